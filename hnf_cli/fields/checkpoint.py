@@ -1,0 +1,148 @@
+"""The hnf checkpoint format: one ``torch.save`` file of plain data, loaded safely.
+
+Layout (a dict; every value is a tensor, str, int, float, bool, None, list or dict,
+so ``torch.load(weights_only=True)`` loads it without unpickling arbitrary objects)::
+
+    format          "hnf-field"
+    version         FORMAT_VERSION (int); newer files are refused with a hint to upgrade
+    hnf_version     version of hnf that wrote the file
+    config          FieldConfig as a dict
+    state_dict      the field's weights (normalised frame)
+    normalization   {"center": [m floats], "scale": float}: x_n = (x - center) * scale
+    source          {"kind": "mesh", "path", "sha256", "vertices", "faces"} or
+                    {"kind": "analytic", "shape", "params": {...}}
+    training        summary dict (steps, loss, timings, settings, ...)
+    parent          None, or {"sha256", ...} for fine-tuned fields
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hnf_cli import __version__
+from hnf_cli.errors import HnfError
+from hnf_cli.fields.config import FieldConfig
+from hnf_cli.fields.field import HybridField, NormalizedField
+from hnf_cli.io.outputs import atomic_output
+
+FORMAT_NAME = "hnf-field"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Checkpoint:
+    """An in-memory checkpoint: the field plus everything needed to use it."""
+
+    field: HybridField
+    center: list[float]
+    scale: float
+    source: dict[str, Any]
+    training: dict[str, Any] = field(default_factory=dict)
+    parent: dict[str, Any] | None = None
+    sha256: str | None = None  # of the file it was loaded from
+
+    @property
+    def config(self) -> FieldConfig:
+        return self.field.config
+
+    def normalized_field(self) -> NormalizedField:
+        """The field in the original frame (see :class:`NormalizedField`)."""
+        return NormalizedField(self.field, torch.tensor(self.center), self.scale)
+
+    def to_dict(self) -> dict[str, Any]:
+        state = {k: v.detach().cpu().contiguous() for k, v in self.field.state_dict().items()}
+        return {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "hnf_version": __version__,
+            "config": self.config.to_dict(),
+            "state_dict": state,
+            "normalization": {"center": [float(c) for c in self.center], "scale": float(self.scale)},
+            "source": self.source,
+            "training": self.training,
+            "parent": self.parent,
+        }
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def save_checkpoint(checkpoint: Checkpoint, path: str | Path, *, force: bool = False) -> str:
+    """Write ``checkpoint`` to ``path`` atomically (temp file + rename); return its sha256.
+
+    An existing file is refused unless ``force``.
+    """
+    buffer = io.BytesIO()
+    torch.save(checkpoint.to_dict(), buffer)
+    data = buffer.getvalue()
+    with atomic_output(path, force=force) as tmp:
+        with open(tmp, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+    return hashlib.sha256(data).hexdigest()
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Checkpoint:
+    """Load and validate an hnf checkpoint; raise :class:`HnfError` with a clear reason."""
+    path = Path(path)
+    if not path.exists():
+        raise HnfError(f"checkpoint {path} does not exist")
+    if path.is_dir():
+        raise HnfError(f"checkpoint {path} is a folder, not a file")
+    if path.stat().st_size == 0:
+        raise HnfError(f"checkpoint {path} is empty (0 bytes); re-create it with `hnf train`")
+    if not zipfile.is_zipfile(path):
+        raise HnfError(f"{path} is not an hnf checkpoint (not a torch zip archive; corrupt or truncated?)")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types here; all mean "not loadable safely"
+        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise HnfError(f"cannot load checkpoint {path} safely: {reason}") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
+        raise HnfError(f"{path} is not an hnf field checkpoint (format tag missing); was it written by `hnf train`?")
+    version = data.get("version")
+    if not isinstance(version, int):
+        raise HnfError(f"checkpoint {path} has no valid format version")
+    if version > FORMAT_VERSION:
+        raise HnfError(f"checkpoint {path} has format version {version}, newer than this hnf supports "
+                       f"({FORMAT_VERSION}); upgrade hnf")
+    try:
+        config = FieldConfig.from_dict(data["config"])
+        module = HybridField(config)
+        module.load_state_dict(data["state_dict"])
+        norm = data["normalization"]
+        center = [float(c) for c in norm["center"]]
+        scale = float(norm["scale"])
+    except HnfError:
+        raise
+    except Exception as exc:
+        raise HnfError(f"checkpoint {path} is damaged: {type(exc).__name__}: {str(exc).splitlines()[0][:160]}") from None
+    if len(center) != config.dim or not scale > 0:
+        raise HnfError(f"checkpoint {path} has an invalid normalisation transform")
+    module.to(device).eval()
+    return Checkpoint(field=module, center=center, scale=scale, source=data.get("source") or {},
+                      training=data.get("training") or {}, parent=data.get("parent"),
+                      sha256=file_sha256(path))
+
+
+def load_field(path: str | Path, device: str | torch.device = "cpu") -> NormalizedField:
+    """Load a checkpoint and return the field in the original mesh frame and units.
+
+    >>> field = load_field("bunny.ckpt")          # doctest: +SKIP
+    >>> sdf = field(torch.tensor([[0.0, 0.1, 0.0]]))  # signed distance, mesh units
+    """
+    return load_checkpoint(path, device).normalized_field().to(device).eval()

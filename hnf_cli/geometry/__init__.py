@@ -1,0 +1,1 @@
+"""Meshes (load, check, normalise), analytic shapes and SDF training pools."""

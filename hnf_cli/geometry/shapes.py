@@ -1,0 +1,96 @@
+"""Analytic shapes with exact signed distance, normals and mean curvature.
+
+Sign convention everywhere in hnf: the SDF is negative inside, the outward normal is
++grad(SDF), and a sphere of radius r has mean curvature H = +1/r.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+
+from hnf_cli.errors import HnfUsageError
+
+SHAPES = ("sphere", "torus")
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """Sphere of ``radius`` centred at the origin (a circle in 2D)."""
+
+    radius: float = 0.5
+    name: str = "sphere"
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        return x.norm(dim=-1) - self.radius
+
+    def normals(self, x: torch.Tensor) -> torch.Tensor:
+        return x / x.norm(dim=-1, keepdim=True)
+
+    def mean_curvature(self, x: torch.Tensor) -> torch.Tensor:
+        """Mean curvature of the level set through x (3D: 1/|x|)."""
+        return 1.0 / x.norm(dim=-1)
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        return self.normals(x) * self.radius
+
+    def params(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Torus:
+    """Torus around the z axis: tube radius ``minor`` at distance ``major`` from the axis."""
+
+    major: float = 0.55
+    minor: float = 0.25
+    name: str = "torus"
+
+    def _ring(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rho = x[..., :2].norm(dim=-1)
+        return rho, torch.stack([rho - self.major, x[..., 2]], dim=-1)
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        return self._ring(x)[1].norm(dim=-1) - self.minor
+
+    def normals(self, x: torch.Tensor) -> torch.Tensor:
+        rho, q = self._ring(x)
+        qn = q / q.norm(dim=-1, keepdim=True)
+        radial = x[..., :2] / rho.unsqueeze(-1)
+        return torch.cat([radial * qn[..., :1], qn[..., 1:]], dim=-1)
+
+    def mean_curvature(self, x: torch.Tensor) -> torch.Tensor:
+        """H = (R + 2 d cos v) / (2 d (R + d cos v)) on the level set at tube distance d."""
+        rho, q = self._ring(x)
+        d = q.norm(dim=-1)
+        cos_v = q[..., 0] / d
+        return (self.major + 2 * d * cos_v) / (2 * d * (self.major + d * cos_v))
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        return x - self.sdf(x).unsqueeze(-1) * self.normals(x)
+
+    def params(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def make_shape(name: str, **params: Any) -> Sphere | Torus:
+    """Build an analytic shape by name (``sphere`` or ``torus``)."""
+    if name == "sphere":
+        return Sphere(**params)
+    if name == "torus":
+        return Torus(**params)
+    raise HnfUsageError(f"unknown shape {name!r}; choose one of {', '.join(SHAPES)}")
+
+
+def sample_shape_surface(shape: Sphere | Torus, count: int, generator: torch.Generator, dim: int = 3) -> torch.Tensor:
+    """About-uniform surface samples: uniform points in a thin shell, projected on the surface."""
+    out = []
+    have = 0
+    while have < count:
+        x = torch.rand(4 * count, dim, generator=generator, dtype=torch.float64) * 2 - 1
+        x = x[shape.sdf(x).abs() < 0.02]
+        out.append(shape.project(x))
+        have += len(x)
+    return torch.cat(out)[:count]

@@ -1,0 +1,1 @@
+"""Fitting fields: SDF training (and, later, fine-tuning)."""
