@@ -138,9 +138,8 @@ class _nullcontext:
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: Typer usage errors become one line and exit code 2."""
-    from typer.main import get_command
-
     from typer import Abort
+    from typer.main import get_command
 
     try:
         from typer._click.exceptions import ClickException

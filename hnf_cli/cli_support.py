@@ -63,7 +63,8 @@ def resolve_device(name: str) -> Any:
         return torch.device("cpu")
     if name == "cuda" or name.startswith("cuda:"):
         if not torch.cuda.is_available():
-            raise HnfUsageError(f"--device {name} requested but CUDA is not available on this machine; use --device cpu")
+            raise HnfUsageError(f"--device {name} requested but CUDA is not available on this machine; "
+                                "use --device cpu")
         try:
             device = torch.device(name)
         except RuntimeError:

@@ -130,7 +130,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Che
     except HnfError:
         raise
     except Exception as exc:
-        raise HnfError(f"checkpoint {path} is damaged: {type(exc).__name__}: {str(exc).splitlines()[0][:160]}") from None
+        reason = str(exc).splitlines()[0][:160] if str(exc) else ""
+        raise HnfError(f"checkpoint {path} is damaged: {type(exc).__name__}: {reason}") from None
     if len(center) != config.dim or not scale > 0:
         raise HnfError(f"checkpoint {path} has an invalid normalisation transform")
     module.to(device).eval()
