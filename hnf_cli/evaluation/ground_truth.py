@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.geometry.mesh import check_count, check_mesh_arrays, sample_surface
 
 __all__ = [
     "GROUND_TRUTH_VERSION",
@@ -72,7 +73,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """
     import igl
 
-    V, F = _check_mesh(vertices, faces)
+    V, F = check_mesh_arrays(vertices, faces)
     normals = np.asarray(
         igl.per_vertex_normals(V, F, igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_AREA),
         dtype=np.float64,
@@ -105,7 +106,7 @@ def vertex_mean_curvature(vertices: np.ndarray, faces: np.ndarray, normals: np.n
     """
     import igl
 
-    V, F = _check_mesh(vertices, faces)
+    V, F = check_mesh_arrays(vertices, faces)
     if normals is None:
         normals = vertex_normals(V, F)
     L = igl.cotmatrix(V, F)
@@ -118,50 +119,6 @@ def vertex_mean_curvature(vertices: np.ndarray, faces: np.ndarray, normals: np.n
 
 
 # --------------------------------------------------------------------------- sampling
-
-
-def sample_surface(
-    vertices: np.ndarray, faces: np.ndarray, n_samples: int, *, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sample points uniformly by area on a triangle mesh.
-
-    Parameters
-    ----------
-    vertices : np.ndarray, shape (V, 3)
-        Vertex positions.
-    faces : np.ndarray, shape (F, 3), int
-        Triangles.
-    n_samples : int
-        Number of points ``n``.
-    seed : int, default 0
-        Seed of ``numpy.random.default_rng``; the same seed gives the same points.
-
-    Returns
-    -------
-    points : np.ndarray, shape (n, 3), float64
-    face_index : np.ndarray, shape (n,), int64
-        Face that holds each point.
-    barycentric : np.ndarray, shape (n, 3), float64
-        Weights of the face's three vertices (non-negative, summing to 1).
-    """
-    V, F = _check_mesh(vertices, faces)
-    n = _check_count(n_samples)
-    areas = _face_areas(V, F)
-    cdf = np.cumsum(areas)
-    total = cdf[-1]
-    if not (np.isfinite(total) and total > 0):
-        raise HnfError("mesh has zero surface area; check that its faces are not degenerate")
-    rng = np.random.default_rng(seed)
-    face_index = np.searchsorted(cdf, rng.random(n) * total, side="right")
-    face_index = np.minimum(face_index, len(F) - 1).astype(np.int64)
-    # a zero-area face can only be drawn by a tie at its cdf step; move it forward
-    face_index = _skip_empty_faces(face_index, areas)
-    u, t = rng.random(n), rng.random(n)
-    s = np.sqrt(u)
-    bary = np.stack([1.0 - s, s * (1.0 - t), s * t], axis=1)
-    corners = V[F[face_index]]  # (n, 3 corners, 3)
-    points = np.einsum("nk,nkd->nd", bary, corners)
-    return points, face_index, bary
 
 
 def interpolate_vertex_values(
@@ -222,7 +179,7 @@ def mesh_ground_truth(
         Bad arrays, a mesh without area, or a mesh whose normals or curvature
         are not finite at the sampled faces (degenerate triangles).
     """
-    V, F = _check_mesh(vertices, faces)
+    V, F = check_mesh_arrays(vertices, faces)
     normals_v = vertex_normals(V, F)
     curvature_v = vertex_mean_curvature(V, F, normals_v)
     points, face_index, bary = sample_surface(V, F, n_samples, seed=seed)
@@ -336,7 +293,7 @@ def cached_mesh_ground_truth(
     mesh_path = Path(mesh_path)
     if not mesh_path.is_file():
         raise HnfUsageError(f"mesh file {mesh_path} does not exist; check the path")
-    n = _check_count(n_samples)
+    n = check_count(n_samples)
     seed = int(seed)
     digest = _sha256(mesh_path)
     folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
@@ -390,51 +347,10 @@ def _read_cache(cache_file: Path, settings: dict[str, Any]) -> dict[str, np.ndar
 # --------------------------------------------------------------------------- helpers
 
 
-def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    V = np.ascontiguousarray(vertices, dtype=np.float64)
-    F_in = np.asarray(faces)
-    if V.ndim != 2 or V.shape[1] != 3 or V.shape[0] == 0:
-        raise HnfError(f"mesh vertices have shape {V.shape}, expected (V, 3) with V > 0")
-    if F_in.ndim != 2 or F_in.shape[1] != 3 or F_in.shape[0] == 0:
-        raise HnfError(f"mesh faces have shape {F_in.shape}, expected (F, 3) triangles with F > 0")
-    if not np.issubdtype(F_in.dtype, np.integer):
-        raise HnfError(f"mesh faces must be integer indices, got dtype {F_in.dtype}")
-    F = np.ascontiguousarray(F_in, dtype=np.int64)
-    if F.min() < 0 or F.max() >= V.shape[0]:
-        raise HnfError(
-            f"mesh faces index vertices {F.min()}..{F.max()} but there are {V.shape[0]}; the mesh is corrupt"
-        )
-    if not np.isfinite(V).all():
-        raise HnfError("mesh vertices hold NaN or infinite coordinates; fix the mesh")
-    return V, F
-
-
-def _check_count(n_samples: int) -> int:
-    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
-        raise HnfUsageError(f"n_samples must be a positive integer, got {n_samples!r}")
-    return int(n_samples)
-
-
-def _face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-
-
 def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
     centre = V.mean(axis=0)
     a, b, c = V[F[:, 0]] - centre, V[F[:, 1]] - centre, V[F[:, 2]] - centre
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
-
-
-def _skip_empty_faces(face_index: np.ndarray, areas: np.ndarray) -> np.ndarray:
-    empty = areas[face_index] <= 0
-    if not empty.any():
-        return face_index
-    positive = np.flatnonzero(areas > 0)
-    pos = np.searchsorted(positive, face_index[empty])
-    face_index = face_index.copy()
-    face_index[empty] = positive[np.minimum(pos, len(positive) - 1)]
-    return face_index
 
 
 def _sha256(path: Path) -> str:

@@ -40,9 +40,10 @@ def sample_zero_level_set(field: Callable[[torch.Tensor], torch.Tensor], count: 
     found: list[torch.Tensor] = []
     have = 0
     tries = 0
+    max_tries = max(20, 8 * count // batch + 8)  # a real surface yields ~2% of the candidates
     while have < count:
         tries += 1
-        if tries > 200:
+        if tries > max_tries:
             raise HnfError(f"found only {have} of {count} points on the field's zero level set; "
                            "is this a signed distance field with a surface inside [-1, 1]^3?")
         cand = (torch.rand(batch, dim, generator=generator) * 2 - 1).to(device)

@@ -68,11 +68,89 @@ def normalization_transform(vertices: np.ndarray) -> tuple[np.ndarray, float]:
     return center, scale
 
 
-def sample_surface(mesh: Mesh, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Area-weighted uniform samples on the surface: points (count, 3) and face indices."""
-    tri = mesh.vertices[mesh.faces]
-    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    face = rng.choice(len(areas), size=count, p=areas / areas.sum())
-    r1, r2 = np.sqrt(rng.random(count)), rng.random(count)
-    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
-    return np.einsum("nk,nkd->nd", bary, tri[face]), face
+def check_mesh_arrays(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) float64 and faces (F, 3) int64, checked for shape, range and finiteness."""
+    V = np.ascontiguousarray(vertices, dtype=np.float64)
+    F_in = np.asarray(faces)
+    if V.ndim != 2 or V.shape[1] != 3 or V.shape[0] == 0:
+        raise HnfError(f"mesh vertices have shape {V.shape}, expected (V, 3) with V > 0")
+    if F_in.ndim != 2 or F_in.shape[1] != 3 or F_in.shape[0] == 0:
+        raise HnfError(f"mesh faces have shape {F_in.shape}, expected (F, 3) triangles with F > 0")
+    if not np.issubdtype(F_in.dtype, np.integer):
+        raise HnfError(f"mesh faces must be integer indices, got dtype {F_in.dtype}")
+    F = np.ascontiguousarray(F_in, dtype=np.int64)
+    if F.min() < 0 or F.max() >= V.shape[0]:
+        raise HnfError(
+            f"mesh faces index vertices {F.min()}..{F.max()} but there are {V.shape[0]}; the mesh is corrupt"
+        )
+    if not np.isfinite(V).all():
+        raise HnfError("mesh vertices hold NaN or infinite coordinates; fix the mesh")
+    return V, F
+
+
+def check_count(n_samples: int) -> int:
+    """A positive integer sample count, or HnfUsageError."""
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise HnfUsageError(f"n_samples must be a positive integer, got {n_samples!r}")
+    return int(n_samples)
+
+
+def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area (F,) of each triangle."""
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, n_samples: int, *, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sample points uniformly by area on a triangle mesh.
+
+    Parameters
+    ----------
+    vertices : np.ndarray, shape (V, 3)
+        Vertex positions.
+    faces : np.ndarray, shape (F, 3), int
+        Triangles.
+    n_samples : int
+        Number of points ``n``.
+    seed : int, default 0
+        Seed of ``numpy.random.default_rng``; the same seed gives the same points.
+
+    Returns
+    -------
+    points : np.ndarray, shape (n, 3), float64
+    face_index : np.ndarray, shape (n,), int64
+        Face that holds each point.
+    barycentric : np.ndarray, shape (n, 3), float64
+        Weights of the face's three vertices (non-negative, summing to 1).
+    """
+    V, F = check_mesh_arrays(vertices, faces)
+    n = check_count(n_samples)
+    areas = face_areas(V, F)
+    cdf = np.cumsum(areas)
+    total = cdf[-1]
+    if not (np.isfinite(total) and total > 0):
+        raise HnfError("mesh has zero surface area; check that its faces are not degenerate")
+    rng = np.random.default_rng(seed)
+    face_index = np.searchsorted(cdf, rng.random(n) * total, side="right")
+    face_index = np.minimum(face_index, len(F) - 1).astype(np.int64)
+    # a zero-area face can only be drawn by a tie at its cdf step; move it forward
+    face_index = _skip_empty_faces(face_index, areas)
+    u, t = rng.random(n), rng.random(n)
+    s = np.sqrt(u)
+    bary = np.stack([1.0 - s, s * (1.0 - t), s * t], axis=1)
+    corners = V[F[face_index]]  # (n, 3 corners, 3)
+    points = np.einsum("nk,nkd->nd", bary, corners)
+    return points, face_index, bary
+
+
+def _skip_empty_faces(face_index: np.ndarray, areas: np.ndarray) -> np.ndarray:
+    empty = areas[face_index] <= 0
+    if not empty.any():
+        return face_index
+    positive = np.flatnonzero(areas > 0)
+    pos = np.searchsorted(positive, face_index[empty])
+    face_index = face_index.copy()
+    face_index[empty] = positive[np.minimum(pos, len(positive) - 1)]
+    return face_index

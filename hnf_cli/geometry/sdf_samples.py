@@ -51,10 +51,10 @@ def mesh_signed_distance(vertices: np.ndarray, faces: np.ndarray, points: np.nda
 
 def mesh_pool(mesh: Mesh, center: np.ndarray, scale: float, size: int, holdout: int, seed: int) -> SdfPool:
     """Pool for a mesh; the mesh is first mapped to the normalised frame."""
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed + 1)
     normalized = Mesh((mesh.vertices - center) * scale, mesh.faces)
     on, near, uniform = mix_counts(size)
-    surface, _ = sample_surface(normalized, on + near + holdout, rng)
+    surface, _, _ = sample_surface(normalized.vertices, normalized.faces, on + near + holdout, seed=seed)
     near_pts = surface[on:on + near] + rng.normal(0, NEAR_SURFACE_STD, (near, 3))
     uni_pts = rng.uniform(-1, 1, (uniform, 3))
     held = surface[on + near:] + rng.normal(0, NEAR_SURFACE_STD, (holdout, 3))

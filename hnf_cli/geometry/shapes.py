@@ -37,7 +37,7 @@ class Sphere:
         return self.normals(x) * self.radius
 
     def params(self) -> dict[str, Any]:
-        return asdict(self)
+        return {k: v for k, v in asdict(self).items() if k != "name"}
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,7 @@ class Torus:
         return x - self.sdf(x).unsqueeze(-1) * self.normals(x)
 
     def params(self) -> dict[str, Any]:
-        return asdict(self)
+        return {k: v for k, v in asdict(self).items() if k != "name"}
 
 
 def make_shape(name: str, **params: Any) -> Sphere | Torus:

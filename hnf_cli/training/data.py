@@ -58,6 +58,7 @@ def analytic_normal_error(field: torch.nn.Module, shape: Any, count: int = 4096,
 
     Returns the mean angle (degrees) and the percentage of points within 1 and 2 degrees.
     """
+    from hnf_cli.evaluation.metrics import normal_metrics
     from hnf_cli.geometry.shapes import sample_shape_surface
 
     device = next(field.parameters()).device
@@ -66,7 +67,5 @@ def analytic_normal_error(field: torch.nn.Module, shape: Any, count: int = 4096,
     exact = shape.normals(points.double()).float()
     x = points.to(device).requires_grad_(True)
     (grad,) = torch.autograd.grad(field(x).sum(), x)
-    pred = torch.nn.functional.normalize(grad.detach().cpu(), dim=-1)
-    angle = torch.rad2deg(torch.acos((pred * exact).sum(-1).clamp(-1, 1)))
-    return {"ad_normal_angle_deg": float(angle.mean()), "ad_aa1": float((angle < 1).float().mean() * 100),
-            "ad_aa2": float((angle < 2).float().mean() * 100)}
+    metrics = normal_metrics(grad.detach().double().cpu().numpy(), exact.double().numpy())
+    return {"ad_normal_angle_deg": metrics["ang_deg"], "ad_aa1": metrics["aa1"], "ad_aa2": metrics["aa2"]}

@@ -1,0 +1,179 @@
+"""Apply an operator to a checkpoint's field at query points (the work behind
+``hnf normals`` and ``hnf curvature``).
+
+Frames: the field lives in the normalised frame x_n = (x - center) * scale, where
+sigma and h are given (as in the paper). Query points come in and results go out in
+the source (mesh) frame: normals are unchanged by the isotropic map, signed distance
+divides by ``scale``, curvatures (1/length) and Laplacian/Hessian of the SDF multiply by
+``scale`` (Gaussian curvature by ``scale**2``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hnf_cli.errors import HnfUsageError
+from hnf_cli.fields.checkpoint import Checkpoint
+from hnf_cli.fields.level_set import sample_zero_level_set
+from hnf_cli.io.points import check_in_domain, read_points
+from hnf_cli.operators import CURVATURE_METHODS, CURVATURE_QUANTITIES, GRADIENT_METHODS, curvature, gradient
+from hnf_cli.operators.engine import run_chunked
+
+Progress = Callable[[int], object]
+
+# Power of the normalisation scale that converts each quantity to the source frame.
+QUANTITY_SCALE_POWER = {"mean": 1, "gaussian": 2, "laplacian": 1, "principal": 1, "hessian": 1}
+QUANTITY_DATASET = {"mean": "mean_curvature", "gaussian": "gaussian_curvature", "laplacian": "laplacian",
+                    "principal": "principal_curvatures", "hessian": "hessian"}
+
+
+@dataclass(frozen=True)
+class OperatorOptions:
+    """How to differentiate: method and its parameters (lengths in the normalised frame)."""
+
+    method: str = "polyfit"
+    """polyfit | ad | fd | gad | sfd (normals); polyfit | fd | ad (curvature)."""
+    sigma: float = 1e-2
+    """Std of the Gaussian samples (polyfit, gad), normalised units."""
+    h: float = 2 / 128
+    """Finite-difference step (fd, sfd), normalised units."""
+    k: int = 256
+    """Samples per query (polyfit, gad)."""
+    sampler: str = "iid"
+    """iid | sobol | shared."""
+    degree: int = 1
+    """Polynomial degree of the normals fit (1 linear, 2 quadratic)."""
+    samples: int = 1
+    """Random directions averaged by sfd (256 gives SFD_256)."""
+    seed: int = 0
+    chunk: int | None = None
+    max_memory_mb: float | None = None
+
+    def to_attrs(self) -> dict[str, Any]:
+        return {k: ("none" if v is None else v) for k, v in asdict(self).items()}
+
+
+def query_points(checkpoint: Checkpoint, *, points_path: str | Path | None, n: int | None, seed: int,
+                 device: torch.device) -> tuple[torch.Tensor, str]:
+    """Query points in the normalised frame (N, m) float32 and a description of their origin.
+
+    From a file (source frame; refused when outside the field's domain) or ``n`` points on
+    the field's zero level set.
+    """
+    dim = checkpoint.config.dim
+    if points_path is not None:
+        source = np.asarray(read_points(points_path, dim=dim), dtype=np.float64)
+        normalized = (source - np.asarray(checkpoint.center)) * checkpoint.scale
+        check_in_domain(normalized)
+        return torch.from_numpy(normalized).float().to(device), f"file {points_path}"
+    if n is None or n <= 0:
+        raise HnfUsageError(f"--n must be a positive number of points, got {n}")
+    pts = sample_zero_level_set(checkpoint.field, n, dim=dim, seed=seed, device=device)
+    return pts, "zero level set"
+
+
+def check_options(opts: OperatorOptions, *, quantity: str | None = None) -> None:
+    """Refuse unknown methods and bad values before any work starts."""
+    methods = GRADIENT_METHODS if quantity is None else CURVATURE_METHODS
+    if opts.method not in methods:
+        raise HnfUsageError(f"unknown method {opts.method!r}; choose one of {', '.join(sorted(methods))}")
+    if quantity is not None and quantity not in CURVATURE_QUANTITIES:
+        raise HnfUsageError(f"unknown quantity {quantity!r}; choose one of {', '.join(CURVATURE_QUANTITIES)}")
+    for name in ("sigma", "h"):
+        value = getattr(opts, name)
+        if not (value > 0 and math.isfinite(value)):
+            raise HnfUsageError(f"--{name} must be a positive number, got {value}")
+    if opts.sigma > 1.0:
+        raise HnfUsageError(f"--sigma {opts.sigma} is wider than the field's domain [-1, 1]; "
+                            "sigma is in the normalised frame (try 1e-3 to 3e-2)")
+    if opts.h > 1.0:
+        raise HnfUsageError(f"--h {opts.h} is wider than the field's domain [-1, 1]; h is in the normalised frame")
+    if opts.degree not in (1, 2):
+        raise HnfUsageError(f"--degree must be 1 or 2, got {opts.degree}")
+    if opts.samples < 1:
+        raise HnfUsageError(f"--samples must be positive, got {opts.samples}")
+    if opts.chunk is not None and opts.chunk < 1:
+        raise HnfUsageError(f"--chunk must be positive, got {opts.chunk}")
+
+
+def field_values(field: torch.nn.Module, points: torch.Tensor, chunk: int = 2**16) -> torch.Tensor:
+    """Field values (N,) at points, chunked, without autograd."""
+    with torch.no_grad():
+        return run_chunked(lambda q, start: field(q), points, chunk=chunk)
+
+
+def compute_normals(field: torch.nn.Module, points: torch.Tensor, opts: OperatorOptions,
+                    progress: Progress | None = None) -> dict[str, torch.Tensor]:
+    """Gradient (N, m), unit normals and field values at ``points`` (normalised frame)."""
+    check_options(opts)
+    grad = gradient(field, points, opts.method, sigma=opts.sigma, h=opts.h, k=opts.k, sampler=opts.sampler,
+                    seed=opts.seed, degree=opts.degree, samples=opts.samples, chunk=opts.chunk,
+                    max_memory_mb=opts.max_memory_mb, progress=progress)
+    return {"gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
+            "sdf": field_values(field, points)}
+
+
+def compute_curvature(field: torch.nn.Module, points: torch.Tensor, quantity: str, opts: OperatorOptions,
+                      progress: Progress | None = None) -> dict[str, torch.Tensor]:
+    """A curvature quantity, the gradient of the same fit, normals and field values."""
+    check_options(opts, quantity=quantity)
+    values, grad = curvature(field, points, quantity, opts.method, sigma=opts.sigma, h=opts.h, k=opts.k,
+                             sampler=opts.sampler, seed=opts.seed, chunk=opts.chunk,
+                             max_memory_mb=opts.max_memory_mb, progress=progress)
+    return {quantity: values, "gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
+            "sdf": field_values(field, points)}
+
+
+def to_source_frame(checkpoint: Checkpoint, points: torch.Tensor, results: dict[str, torch.Tensor],
+                    quantity: str | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Points and output datasets in the source frame, as float64 numpy arrays."""
+    scale = checkpoint.scale
+    pts = points.detach().double().cpu().numpy() / scale + np.asarray(checkpoint.center)
+    out: dict[str, np.ndarray] = {}
+    if quantity is not None:
+        value = results[quantity].detach().double().cpu().numpy() * scale ** QUANTITY_SCALE_POWER[quantity]
+        if quantity == "hessian":
+            value = value.reshape(len(value), -1)  # row-major H_00, H_01, ...
+        out[QUANTITY_DATASET[quantity]] = value
+    out["normals"] = results["normals"].detach().double().cpu().numpy()
+    out["sdf"] = results["sdf"].detach().double().cpu().numpy() / scale
+    return pts, out
+
+
+def analytic_accuracy(checkpoint: Checkpoint, points: torch.Tensor, results: dict[str, torch.Tensor],
+                      quantity: str | None = None) -> dict[str, Any] | None:
+    """Errors against the exact normals (and mean curvature) when the field was trained
+    on an analytic shape; None otherwise. Evaluated at the query points, whose level set
+    of the exact SDF has the exact normal and curvature used here."""
+    from hnf_cli.evaluation.metrics import curvature_metrics, normal_metrics
+    from hnf_cli.geometry.shapes import make_shape
+
+    if checkpoint.source.get("kind") != "analytic":
+        return None
+    shape = make_shape(checkpoint.source["shape"], **checkpoint.source.get("params", {}))
+    x = points.detach().double().cpu()
+    accuracy: dict[str, Any] = {"reference": f"exact {shape.name}",
+                                "normals": normal_metrics(results["normals"].detach().double().cpu().numpy(),
+                                                          shape.normals(x).numpy())}
+    if quantity == "mean" and x.shape[1] == 3:
+        accuracy["mean_curvature"] = curvature_metrics(results["mean"].detach().double().cpu().numpy(),
+                                                       shape.mean_curvature(x).numpy())
+    return accuracy
+
+
+def gradient_norm_stats(grad: torch.Tensor) -> dict[str, float]:
+    """Statistics of |grad| (1 for a true SDF): mean, std, min, max, and non-finite count."""
+    norm = grad.detach().double().norm(dim=-1)
+    finite = norm[torch.isfinite(norm)]
+    if len(finite) == 0:
+        return {"mean": float("nan"), "std": float("nan"), "min": float("nan"), "max": float("nan"),
+                "non_finite": int(len(norm))}
+    return {"mean": float(finite.mean()), "std": float(finite.std()) if len(finite) > 1 else 0.0,
+            "min": float(finite.min()), "max": float(finite.max()), "non_finite": int(len(norm) - len(finite))}
