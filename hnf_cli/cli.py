@@ -16,6 +16,7 @@ import typer
 
 from hnf_cli import __version__
 from hnf_cli.cli_support import emit_report, fail, handle_errors, progress_bar, resolve_device, stderr
+from hnf_cli.errors import HnfError, HnfUsageError
 
 app = typer.Typer(
     name="hnf",
@@ -150,7 +151,7 @@ MemOpt = Annotated[Optional[float], typer.Option("--max-memory", help="Memory bu
 
 def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optional[str], n: int,
                opts_kwargs: dict, quantity: Optional[str], device: str, force: bool, as_json: bool,
-               quiet: bool, colormap: bool = True) -> None:
+               quiet: bool, colormap: bool = True, mesh: Optional[Path] = None) -> None:
     """Shared body of `normals` and `curvature`: points, operator, frames, files, report."""
     from hnf_cli.fields.checkpoint import load_checkpoint
     from hnf_cli.io.outputs import check_output_path, write_json_report, write_output
@@ -166,6 +167,8 @@ def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optio
 
     opts = OperatorOptions(**opts_kwargs)
     check_options(opts, quantity=quantity)
+    if mesh is not None and not mesh.exists():
+        raise HnfError(f"mesh {mesh} does not exist")
     out = output if output is not None else f"{checkpoint.stem}-{kind}.h5"
     to_stdout = out == "-"
     report_path = None if to_stdout else Path(out).with_suffix(".report.json")
@@ -193,6 +196,8 @@ def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optio
     from hnf_cli.query import analytic_accuracy
 
     accuracy = analytic_accuracy(ckpt, pts, results, quantity)
+    if mesh is not None:
+        accuracy = _mesh_accuracy(ckpt, mesh, source_points, datasets, quantity)
     if accuracy is not None:
         report["accuracy"] = accuracy
     if quantity is not None and results[quantity].ndim == 1:
@@ -217,6 +222,41 @@ def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optio
         emit_report(report, as_json=as_json, title=f"hnf {kind}")
 
 
+def _mesh_accuracy(ckpt, mesh: Path, source_points, datasets: dict, quantity: Optional[str]) -> dict:
+    """Errors against the mesh's ground truth at each point's closest mesh point."""
+    from hnf_cli.evaluation.ground_truth import ground_truth_at_points, load_mesh_arrays
+    from hnf_cli.evaluation.metrics import curvature_metrics, normal_metrics
+
+    _warn_if_other_mesh(ckpt, mesh)
+    vertices, faces = load_mesh_arrays(mesh)
+    truth = ground_truth_at_points(vertices, faces, source_points)
+    accuracy = {"reference": f"mesh {mesh} (closest point)", "normals": normal_metrics(datasets["normals"],
+                                                                                       truth["normals"]),
+                "distance_to_mesh_mean": float(truth["distance"].mean())}
+    if quantity == "mean":
+        # RRE in the normalised frame, as in the paper and `hnf evaluate`
+        accuracy["mean_curvature"] = curvature_metrics(datasets["mean_curvature"] / ckpt.scale,
+                                                       truth["mean_curvature"] / ckpt.scale)
+    return accuracy
+
+
+def _warn_if_other_mesh(ckpt, mesh: Path) -> None:
+    from hnf_cli.fields.checkpoint import file_sha256
+
+    recorded = ckpt.source.get("sha256") if ckpt.source.get("kind") == "mesh" else None
+    if recorded is not None and recorded != file_sha256(mesh):
+        stderr.print(f"[yellow]warning:[/] {mesh} is not the mesh this field was trained on "
+                     f"({ckpt.source.get('path')}); metrics compare different shapes",
+                     highlight=False, soft_wrap=True)
+    elif ckpt.source.get("kind") == "analytic":
+        stderr.print(f"[yellow]warning:[/] this field was trained on an analytic {ckpt.source.get('shape')}, "
+                     f"not on {mesh}", highlight=False, soft_wrap=True)
+
+
+MeshOpt = Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh: add accuracy metrics against "
+                                                 "its ground truth (closest mesh point) to the report.")]
+
+
 @app.command()
 @handle_errors
 def normals(
@@ -235,6 +275,7 @@ def normals(
                                          "SFD_256).")] = 1,
     points: PointsOpt = None,
     n: NOpt = 4096,
+    mesh: MeshOpt = None,
     chunk: ChunkOpt = None,
     max_memory: MemOpt = None,
     seed: SeedOpt = 0,
@@ -249,7 +290,8 @@ def normals(
     """
     _run_query("normals", checkpoint, output, points, n,
                dict(method=method, sigma=sigma, h=h, k=k, sampler=sampler, degree=degree, samples=samples,
-                    seed=seed, chunk=chunk, max_memory_mb=max_memory), None, device, force, as_json, quiet)
+                    seed=seed, chunk=chunk, max_memory_mb=max_memory), None, device, force, as_json, quiet,
+               mesh=mesh)
 
 
 @app.command("curvature")
@@ -269,6 +311,7 @@ def curvature_command(
     sampler: SamplerOpt = "iid",
     points: PointsOpt = None,
     n: NOpt = 4096,
+    mesh: MeshOpt = None,
     chunk: ChunkOpt = None,
     max_memory: MemOpt = None,
     no_color: Annotated[bool, typer.Option("--no-color", help="PLY: no colour map of the value.")] = False,
@@ -285,7 +328,263 @@ def curvature_command(
     """
     _run_query("curvature", checkpoint, output, points, n,
                dict(method=method, sigma=sigma, h=h, k=k, sampler=sampler, seed=seed, chunk=chunk,
-                    max_memory_mb=max_memory), quantity, device, force, as_json, quiet, colormap=not no_color)
+                    max_memory_mb=max_memory), quantity, device, force, as_json, quiet, colormap=not no_color,
+               mesh=mesh)
+
+
+def _load_truth(ckpt, mesh: Path, n_points: int, seed: int, device, quiet: bool):
+    """Cached mesh ground truth, mapped to the field's frame."""
+    from hnf_cli.evaluation.evaluate import ground_truth_in_field
+    from hnf_cli.evaluation.ground_truth import cached_mesh_ground_truth
+
+    if n_points < 1:
+        raise HnfUsageError(f"--eval-points must be positive, got {n_points}")
+    _warn_if_other_mesh(ckpt, mesh)
+    with stderr.status("mesh ground truth", spinner="dots") if not quiet else _nullcontext():
+        truth = cached_mesh_ground_truth(mesh, n_samples=n_points, seed=seed)
+    return ground_truth_in_field(ckpt, truth, device)
+
+
+EvalPointsOpt = Annotated[int, typer.Option("--eval-points", help="Ground-truth surface samples (the paper: "
+                                            "2^18).")]
+
+
+@app.command()
+@handle_errors
+def evaluate(
+    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint.")],
+    mesh: Annotated[Path, typer.Option("--mesh", help="Reference mesh (ground-truth normals and curvature).")],
+    methods: Annotated[str, typer.Option("--methods", help="Comma-separated normal operators: ad, fd, gad, sfd, "
+                                         "sfd256, polyfit.")] = "ad,fd,gad,sfd,sfd256,polyfit",
+    curvature_methods: Annotated[str, typer.Option("--curvature-methods", help="Mean-curvature operators: fd, "
+                                                   "polyfit (empty for none).")] = "fd,polyfit",
+    sigma: Annotated[float, typer.Option("--sigma", help="polyfit sigma for normals.")] = 1e-2,
+    gad_sigma: Annotated[float, typer.Option("--gad-sigma", help="GAD sigma.")] = 5e-3,
+    h: Annotated[float, typer.Option("--h", help="FD step for normals.")] = 2 / 128,
+    sfd_h: Annotated[float, typer.Option("--sfd-h", help="SFD step.")] = 2 / 128,
+    curvature_sigma: Annotated[float, typer.Option("--curvature-sigma", help="polyfit sigma for curvature.")]
+    = 1e-2,
+    curvature_h: Annotated[float, typer.Option("--curvature-h", help="FD step for curvature.")] = 2 / 64,
+    k: KOpt = 256,
+    sampler: SamplerOpt = "iid",
+    degree: Annotated[int, typer.Option("--degree", help="polyfit degree for normals.")] = 1,
+    eval_points: EvalPointsOpt = 2**18,
+    surface: Annotated[bool, typer.Option("--surface/--no-surface", help="Chamfer distance and F-score of the "
+                                          "marching-cubes surface.")] = True,
+    mc_resolution: Annotated[int, typer.Option("--mc-resolution", help="Marching-cubes grid resolution.")] = 256,
+    fscore_tau: Annotated[float, typer.Option("--fscore-tau", help="F-score distance threshold (normalised "
+                                              "frame).")] = 0.005,
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="JSON report (default "
+                                                   "CKPT-eval.json); a Markdown table is written beside it.")]
+    = None,
+    chunk: ChunkOpt = None,
+    seed: SeedOpt = 0,
+    device: DeviceOpt = "cpu",
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Accuracy of each operator against a mesh's ground truth, with timings.
+
+    Normals: L2, mean angle, AA@1, AA@2; mean curvature: RRE; the field's surface:
+    Chamfer distance and F-score of its marching-cubes mesh.
+    """
+    from rich.table import Table
+
+    from hnf_cli.evaluation.evaluate import (
+        CURVATURE_METHODS,
+        MethodSettings,
+        evaluate_methods,
+        markdown_table,
+        parse_methods,
+        settings_dict,
+    )
+    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.io.outputs import check_output_path, write_json_report
+    from hnf_cli.query import OperatorOptions, check_options
+
+    method_list = parse_methods(methods)
+    curv_list = parse_methods(curvature_methods, CURVATURE_METHODS) if curvature_methods.strip() else []
+    for value, name in ((sigma, "--sigma"), (gad_sigma, "--gad-sigma"), (h, "--h"), (sfd_h, "--sfd-h"),
+                        (curvature_sigma, "--curvature-sigma"), (curvature_h, "--curvature-h"),
+                        (fscore_tau, "--fscore-tau")):
+        check_options(OperatorOptions(sigma=value if "sigma" in name else 1e-2, h=value if "sigma" not in name
+                                      else 0.01, k=k, sampler=sampler, degree=degree, chunk=chunk))
+    if mc_resolution < 8:
+        raise HnfUsageError(f"--mc-resolution must be at least 8, got {mc_resolution}")
+    if "polyfit" in method_list or "polyfit" in curv_list or "gad" in method_list:
+        from hnf_cli.operators.polyfit import n_coefficients
+
+        need = n_coefficients(3, 2 if "polyfit" in curv_list or degree == 2 else 1)
+        if k <= need:
+            raise HnfUsageError(f"--k {k} is too small: the fit has {need} coefficients, so k must exceed it")
+    out = output if output is not None else Path(f"{checkpoint.stem}-eval.json")
+    md_path = out.with_suffix(".md")
+    check_output_path(out, force)
+    check_output_path(md_path, force)
+    if not mesh.exists():
+        raise HnfError(f"mesh {mesh} does not exist")
+    torch_device = resolve_device(device)
+    ckpt = load_checkpoint(checkpoint, torch_device)
+    started = time.perf_counter()
+    truth = _load_truth(ckpt, mesh, eval_points, seed, torch_device, quiet)
+    settings = MethodSettings(polyfit_sigma=sigma, gad_sigma=gad_sigma, fd_h=h, sfd_h=sfd_h,
+                              curvature_sigma=curvature_sigma, curvature_h=curvature_h, k=k, sampler=sampler,
+                              degree=degree, seed=seed, chunk=chunk)
+    n_tasks = len(method_list) + len(curv_list)
+    with progress_bar("evaluate", n_tasks * len(truth.points), enabled=not quiet) as update:
+        done = {"base": 0, "task": None}
+
+        def progress(task: str, n: int) -> None:
+            if task != done["task"]:
+                if done["task"] is not None:
+                    done["base"] += len(truth.points)
+                done["task"] = task
+            update(done["base"] + n)
+
+        rows = evaluate_methods(ckpt.field, truth, method_list, settings, curv_list, progress=progress)
+    report = {"checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "mesh": str(mesh),
+              "eval_points": len(truth.points), "frame": "normalised (sigma, h, curvature)",
+              "settings": settings_dict(settings), "rows": rows}
+    if surface:
+        from hnf_cli.evaluation.ground_truth import load_mesh_arrays
+        from hnf_cli.evaluation.surface import surface_metrics
+
+        vertices, faces = load_mesh_arrays(mesh)
+        ref = (vertices - np.asarray(ckpt.center)) * ckpt.scale
+        with stderr.status("marching cubes, Chamfer and F-score", spinner="dots") if not quiet else _nullcontext():
+            report["surface"] = surface_metrics(ckpt.field, ref, faces, resolution=mc_resolution, tau=fscore_tau,
+                                                seed=seed, device=torch_device)
+    report["seconds"] = time.perf_counter() - started
+    markdown = markdown_table(rows, title=f"{checkpoint.name} vs {mesh.name} ({len(truth.points)} points)")
+    if surface:
+        sm = report["surface"]
+        markdown += (f"\nSurface (marching cubes {sm['resolution']}^3): Chamfer {sm['chamfer']:.3e}, "
+                     f"F-score@{sm['tau']} {sm['fscore']:.4f} (normalised frame)\n")
+    write_json_report(out, report, force=force)
+    from hnf_cli.io.outputs import atomic_output
+
+    with atomic_output(md_path, force=force) as tmp:
+        tmp.write_text(markdown)
+    if as_json:
+        emit_report(report, as_json=True, title="")
+        return
+    table = Table(title=f"hnf evaluate: {checkpoint.name} vs {mesh.name} ({len(truth.points)} points)")
+    for col in ("target", "method", "parameter", "L2", "Ang", "AA@1", "AA@2", "RRE", "s"):
+        table.add_column(col, justify="right" if col not in ("target", "method", "parameter") else "left")
+    for r in rows:
+        param = "-" if r["value"] is None else f"{r['parameter']}={r['value']:.4g}"
+        if r["target"] == "normals":
+            cells = [f"{r['l2']:.4f}", f"{r['ang_deg']:.3f}", f"{r['aa1']:.1f}", f"{r['aa2']:.1f}", "-"]
+        else:
+            cells = ["-", "-", "-", "-", f"{r['rre_mean']:.4f}"]
+        table.add_row(r["target"], r["method"], param, *cells, f"{r['seconds']:.1f}")
+    from rich.console import Console
+
+    Console(width=max(Console().width, 110)).print(table)
+    if surface:
+        sm = report["surface"]
+        typer.echo(f"surface: Chamfer {sm['chamfer']:.3e}, F-score@{sm['tau']} {sm['fscore']:.4f} "
+                   f"(marching cubes {sm['resolution']}^3, normalised frame)")
+    typer.echo(f"report: {out} and {md_path}")
+
+
+@app.command("sweep-sigma")
+@handle_errors
+def sweep_sigma(
+    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint.")],
+    mesh: Annotated[Path, typer.Option("--mesh", help="Reference mesh (ground truth).")],
+    target: Annotated[str, typer.Option("--target", help="normals (criterion: mean angle) or curvature "
+                                        "(criterion: mean RRE).")] = "normals",
+    method: Annotated[str, typer.Option("--method", "-m", help="polyfit (sigma), fd (h), gad (sigma), sfd256 "
+                                        "(h); curvature: polyfit or fd.")] = "polyfit",
+    k: KOpt = 256,
+    sampler: SamplerOpt = "iid",
+    degree: Annotated[int, typer.Option("--degree", help="polyfit degree for normals.")] = 1,
+    fine: Annotated[int, typer.Option("--fine", help="Values in the second, zoomed level (the paper: 20; 0 "
+                                      "for the coarse level only).")] = 20,
+    eval_points: EvalPointsOpt = 8192,
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="Curve as JSON (default "
+                                                   "CKPT-sweep-TARGET-METHOD.json); a PNG plot beside it.")]
+    = None,
+    chunk: ChunkOpt = None,
+    seed: SeedOpt = 0,
+    device: DeviceOpt = "cpu",
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print only the best value (for shell capture); "
+                                        "no progress bar.")] = False,
+) -> None:
+    """Telescopic search of sigma (or FD's h) against a mesh's ground truth.
+
+    Example: `sigma=$(hnf sweep-sigma bunny.ckpt --mesh bunny.obj --quiet)`.
+    """
+    from hnf_cli.evaluation.evaluate import (
+        CURVATURE_METHODS,
+        PARAMETER,
+        MethodSettings,
+        evaluate_curvature,
+        evaluate_normals,
+        settings_dict,
+    )
+    from hnf_cli.evaluation.sweep import H_GRID, SIGMA_GRID, plot_sweep, telescopic_search
+    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.io.outputs import atomic_output, check_output_path, write_json_report
+
+    if target not in ("normals", "curvature"):
+        raise HnfUsageError(f"unknown --target {target!r}; choose normals or curvature")
+    allowed = ("polyfit", "fd", "gad", "sfd256") if target == "normals" else CURVATURE_METHODS
+    if method not in allowed:
+        raise HnfUsageError(f"--method {method!r} cannot be swept for {target}; choose one of {', '.join(allowed)}")
+    if fine < 0:
+        raise HnfUsageError(f"--fine must be >= 0, got {fine}")
+    if method in ("polyfit", "gad"):
+        from hnf_cli.operators.polyfit import n_coefficients
+
+        need = n_coefficients(3, 2 if target == "curvature" or degree == 2 else 1)
+        if k <= need:
+            raise HnfUsageError(f"--k {k} is too small: the fit has {need} coefficients, so k must exceed it")
+    out = output if output is not None else Path(f"{checkpoint.stem}-sweep-{target}-{method}.json")
+    png = out.with_suffix(".png")
+    check_output_path(out, force)
+    check_output_path(png, force)
+    if not mesh.exists():
+        raise HnfError(f"mesh {mesh} does not exist")
+    torch_device = resolve_device(device)
+    ckpt = load_checkpoint(checkpoint, torch_device)
+    started = time.perf_counter()
+    truth = _load_truth(ckpt, mesh, eval_points, seed, torch_device, True)
+    settings = MethodSettings(k=k, sampler=sampler, degree=degree, seed=seed, chunk=chunk)
+    criterion = "ang_deg" if target == "normals" else "rre_mean"
+    evaluate_one = evaluate_normals if target == "normals" else evaluate_curvature
+    rows = []
+
+    def objective(value: float) -> float:
+        row = evaluate_one(ckpt.field, truth, method, value, settings)
+        rows.append(row)
+        return row[criterion]
+
+    grid = SIGMA_GRID if PARAMETER[method] == "sigma" else H_GRID
+    with progress_bar(f"sweep {PARAMETER[method]}", len(grid) + fine, enabled=not quiet) as update:
+        result = telescopic_search(objective, grid, fine=fine, progress=lambda done, total: update(done))
+    report = {"checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "mesh": str(mesh),
+              "target": target, "method": method, "parameter": PARAMETER[method], "criterion": criterion,
+              "best": result.best, "best_score": result.best_score, "bracket": result.bracket,
+              "coarse_grid": list(grid), "curve": [{"value": v, "score": sc} for v, sc in result.curve],
+              "rows": rows, "eval_points": len(truth.points), "settings": settings_dict(settings),
+              "seconds": time.perf_counter() - started}
+    write_json_report(out, report, force=force)
+    with atomic_output(png, force=force) as tmp:
+        plot_sweep(result, str(tmp), xlabel=f"{PARAMETER[method]} (normalised frame)",
+                   ylabel="mean angle error (deg)" if target == "normals" else "mean RRE",
+                   title=f"{checkpoint.stem}: {method} {target}")
+    if quiet:
+        typer.echo(f"{result.best:.6g}")
+    elif as_json:
+        emit_report(report, as_json=True, title="")
+    else:
+        typer.echo(f"best {PARAMETER[method]} = {result.best:.6g} ({criterion} {result.best_score:.4g}); "
+                   f"curve: {out}, plot: {png}")
 
 
 class _nullcontext:

@@ -359,3 +359,23 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def ground_truth_at_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> dict[str, np.ndarray]:
+    """Ground truth at arbitrary points: the normal and mean curvature interpolated at
+    each point's closest point on the mesh (same conventions as :func:`mesh_ground_truth`).
+
+    Returns ``normals`` (n, 3), ``mean_curvature`` (n,) and ``distance`` (n,) to the mesh.
+    """
+    import point_cloud_utils as pcu
+
+    V, F = check_mesh_arrays(vertices, faces)
+    normals = vertex_normals(V, F)
+    curvature = vertex_mean_curvature(V, F, normals)
+    dist, face_index, bary = pcu.closest_points_on_mesh(np.ascontiguousarray(points, dtype=np.float64), V,
+                                                        np.ascontiguousarray(F, dtype=np.int32))
+    face_index = np.asarray(face_index, dtype=np.int64)
+    n = interpolate_vertex_values(normals, F, face_index, bary)
+    n /= np.linalg.norm(n, axis=1, keepdims=True).clip(1e-300)
+    return {"normals": n, "mean_curvature": interpolate_vertex_values(curvature, F, face_index, bary),
+            "distance": np.asarray(dist, dtype=np.float64)}
