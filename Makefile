@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 RUNS   ?= runs
 
-.PHONY: setup demo test lint bench bench-fields clean
+.PHONY: setup demo test lint bench bench-fields table1 clean
 
 ## setup: create .venv with the CPU build of torch 2.13.0 and hnf (editable) + test tools
 setup:
@@ -30,6 +30,50 @@ bench: bench-fields
 
 bench-fields:
 	$(BIN)/python benchmarks/bench_fields.py
+
+## table1: the paper's Table 1 on every mesh in $(MESHES) (trains what is missing)
+##   make table1 MESHES=../shared/meshes ARCH=ngp        light settings (about an hour on 2 CPU cores)
+##   make table1 FULL=1                                  the paper's settings (hours per shape here)
+##   safe under make -j2; add THREADS=1 so two jobs do not oversubscribe the cores
+MESHES  ?= ../shared/meshes
+ARCH    ?= ngp
+FULL    ?=
+THREADS ?=
+HNF     := $(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/hnf
+SHAPES  := $(basename $(notdir $(wildcard $(MESHES)/*.obj)))
+T1      := $(RUNS)/table1-$(ARCH)$(if $(FULL),-full,)
+ifeq ($(FULL),1)
+TRAIN_OPTS := --steps 10000
+SWEEP_OPTS := --eval-points 16384 --fine 20
+AUX_SWEEP  := --eval-points 16384 --fine 20
+EVAL_OPTS  := --eval-points 262144 --mc-resolution 256
+else
+TRAIN_OPTS :=
+SWEEP_OPTS := --eval-points 2048 --fine 8
+AUX_SWEEP  := --eval-points 2048 --fine 0
+EVAL_OPTS  := --eval-points 16384 --mc-resolution 128
+endif
+
+table1: $(T1)/table1.md
+
+$(T1)/table1.md: $(SHAPES:%=$(T1)/%.eval.json)
+	$(BIN)/python -m hnf_cli.evaluation.tables table1 $@ $^
+
+$(T1)/%.ckpt: $(MESHES)/%.obj
+	@mkdir -p $(T1)
+	$(HNF) train $< -o $@ --arch $(ARCH) $(TRAIN_OPTS) --force --quiet --json > $(T1)/$*.train.json
+
+$(T1)/%.eval.json: $(T1)/%.ckpt
+	set -e; m=$(MESHES)/$*.obj; p=$(T1)/$*; \
+	s=$$($(HNF) sweep-sigma $< --mesh $$m --target normals -m polyfit $(SWEEP_OPTS) -o $$p.sweep-normals-polyfit.json --force --quiet); \
+	h=$$($(HNF) sweep-sigma $< --mesh $$m --target normals -m fd $(SWEEP_OPTS) -o $$p.sweep-normals-fd.json --force --quiet); \
+	g=$$($(HNF) sweep-sigma $< --mesh $$m --target normals -m gad $(AUX_SWEEP) -o $$p.sweep-normals-gad.json --force --quiet); \
+	sh=$$($(HNF) sweep-sigma $< --mesh $$m --target normals -m sfd256 $(AUX_SWEEP) -o $$p.sweep-normals-sfd256.json --force --quiet); \
+	cs=$$($(HNF) sweep-sigma $< --mesh $$m --target curvature -m polyfit $(SWEEP_OPTS) -o $$p.sweep-curvature-polyfit.json --force --quiet); \
+	ch=$$($(HNF) sweep-sigma $< --mesh $$m --target curvature -m fd $(SWEEP_OPTS) -o $$p.sweep-curvature-fd.json --force --quiet); \
+	$(HNF) evaluate $< --mesh $$m --sigma $$s --h $$h --gad-sigma $$g --sfd-h $$sh --curvature-sigma $$cs \
+	  --curvature-h $$ch $(EVAL_OPTS) -o $@.tmp.json --force --quiet > /dev/null; \
+	mv $@.tmp.json $@; mv $@.tmp.md $(T1)/$*.eval.md
 
 clean:
 	rm -rf $(RUNS) benchmarks/results .pytest_cache

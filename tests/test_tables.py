@@ -1,0 +1,38 @@
+"""Table assembly from evaluate reports."""
+
+from __future__ import annotations
+
+import json
+
+from hnf_cli.evaluation.tables import main, table1_markdown
+
+
+def _report(ad, fd, poly, rre_fd, rre_poly):
+    def normal(method, ang, value):
+        return {"target": "normals", "method": method, "parameter": "h", "value": value, "l2": ang / 60,
+                "ang_deg": ang, "aa1": 100 - ang, "aa2": 100 - ang / 2, "seconds": 1.0}
+
+    rows = [normal("ad", ad, None), normal("fd", fd, 2 / 128), normal("gad", 2.0, 5e-3), normal("sfd", 57.0, 0.01),
+            normal("sfd256", 3.5, 0.01), normal("polyfit", poly, 1e-2),
+            {"target": "curvature", "method": "fd", "value": 2 / 64, "rre_mean": rre_fd, "seconds": 1.0},
+            {"target": "curvature", "method": "polyfit", "value": 7e-3, "rre_mean": rre_poly, "seconds": 1.0}]
+    return {"rows": rows, "eval_points": 100, "settings": {"k": 256, "sampler": "iid"}}
+
+
+def test_table1_means_and_claims(tmp_path):
+    reports = [_report(7.0, 1.2, 0.8, 0.4, 0.3), _report(5.0, 2.0, 2.5, 0.5, 0.6)]
+    text = table1_markdown(reports, ["bunny", "cow"])
+    lines = text.splitlines()
+    assert lines[2].startswith("| bunny | 0.1167 | 7.00 |")
+    mean = next(line for line in lines if line.startswith("| **mean**"))
+    assert "**6.00**" in mean and "**1.60**" in mean and "**1.65**" in mean
+    assert "| GAD |" in text and "| SFD_256 |" in text
+    assert "Ours < FD on angle error: 1/2 shapes; FD < AD: 2/2; Ours < FD on RRE: 1/2." in text
+    assert "cow (Ang: AD 5.00, FD 2.00, Ours 2.50)" in text
+    paths = []
+    for name, rep in zip(("bunny", "cow"), reports):
+        path = tmp_path / f"{name}.eval.json"
+        path.write_text(json.dumps(rep))
+        paths.append(str(path))
+    assert main(["table1", str(tmp_path / "t.md"), *paths]) == 0
+    assert (tmp_path / "t.md").read_text().startswith("# Table 1")
