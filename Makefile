@@ -13,10 +13,11 @@ setup:
 	$(BIN)/python -m pip install --quiet torch==2.13.0
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 
-## demo: the main job on the built-in torus (no download, no shared file)
+## demo: the main job on the built-in torus (no download, no shared file): train a
+## field, then autodiff vs polynomial-fit normals (errors against the exact torus) and
+## mean curvature
 demo:
-	mkdir -p $(RUNS)
-	$(BIN)/hnf train --shape torus -o $(RUNS)/torus.ckpt --force
+	HNF=$(BIN)/hnf bash examples/quickstart.sh $(RUNS)/quickstart
 
 ## test: the whole test suite (what CI runs)
 test:
