@@ -79,6 +79,19 @@ def train(
     log2_table_size: Annotated[Optional[int], typer.Option("--log2-table-size",
                                                            help="Hash table size per level, log2 (ngp; "
                                                            "default 19).")] = None,
+    eikonal: Annotated[float, typer.Option("--eikonal", help="Weight of the autodiff eikonal loss "
+                                           "(baseline; the paper: 1e-3).")] = 0.0,
+    fd_eikonal: Annotated[float, typer.Option("--fd-eikonal", help="Weight of the finite-difference eikonal "
+                                              "loss (Neuralangelo's variant).")] = 0.0,
+    fd_h: Annotated[float, typer.Option("--fd-h", help="Step of the FD eikonal loss (normalised frame).")]
+    = 2 / 256,
+    reg_from_step: Annotated[Optional[int], typer.Option("--reg-from-step", help="Warm-start regularised "
+                                                         "training: MSE for this many steps, then the "
+                                                         "polynomial-fit gradient-matching loss.")] = None,
+    reg_lambda: Annotated[float, typer.Option("--reg-lambda", help="Weight of the gradient term after "
+                                              "--reg-from-step.")] = 1.0,
+    reg_sigma: Annotated[float, typer.Option("--reg-sigma", help="sigma of the polynomial-fit targets after "
+                                             "--reg-from-step.")] = 1e-2,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
     force: ForceOpt = False,
@@ -99,8 +112,9 @@ def train(
     from hnf_cli.training.train import TrainConfig, train_sdf
 
     check_output_path(output, force)
-    config = TrainConfig(steps=steps, batch=batch, lr=lr, lr_final=lr_final, pool_size=pool_size,
-                         seed=seed).validated()
+    config = TrainConfig(steps=steps, batch=batch, lr=lr, lr_final=lr_final, pool_size=pool_size, seed=seed,
+                         eikonal=eikonal, fd_eikonal=fd_eikonal, fd_h=fd_h, reg_from_step=reg_from_step,
+                         reg_lambda=reg_lambda, reg_sigma=reg_sigma).validated()
     overrides = {} if log2_table_size is None else {"log2_table_size": log2_table_size}
     field_config = FieldConfig.preset(arch.value, dim=dim, **overrides)
     torch_device = resolve_device(device)
@@ -330,6 +344,89 @@ def curvature_command(
                dict(method=method, sigma=sigma, h=h, k=k, sampler=sampler, seed=seed, chunk=chunk,
                     max_memory_mb=max_memory), quantity, device, force, as_json, quiet, colormap=not no_color,
                mesh=mesh)
+
+
+@app.command()
+@handle_errors
+def finetune(
+    checkpoint: Annotated[Path, typer.Argument(help="Pre-trained field checkpoint (M).")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Fine-tuned checkpoint to write.")]
+    = Path("tuned.ckpt"),
+    sigma: Annotated[Optional[float], typer.Option("--sigma", help="sigma of the polynomial-fit targets "
+                                                   "(normalised frame).")] = None,
+    sigmas: Annotated[Optional[str], typer.Option("--sigmas", help="Ensemble: comma-separated sigmas (the "
+                                                  "paper: 1e-3 to 1e-2); the best member is kept.")] = None,
+    target: Annotated[str, typer.Option("--target", help="polyfit or fd targets.")] = "polyfit",
+    hs: Annotated[Optional[str], typer.Option("--hs", help="FD target steps, comma-separated (the paper: "
+                                              "2/2^i, 5 <= i <= 9).")] = None,
+    steps: Annotated[int, typer.Option("--steps", help="Adam steps per member (the paper: 4000).")] = 300,
+    lr: Annotated[float, typer.Option("--lr", help="Constant Adam learning rate.")] = 2e-3,
+    lam: Annotated[float, typer.Option("--lambda", help="Weight of the gradient-matching term.")] = 1.0,
+    batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 4096,
+    pool_size: Annotated[int, typer.Option("--pool-size", help="Points whose targets are computed once.")]
+    = 2**16,
+    k: Annotated[int, typer.Option("--k", help="Samples per target point.")] = 64,
+    sampler: SamplerOpt = "shared",
+    mesh: Annotated[Optional[Path], typer.Option("--mesh", help="Judge ensemble members by AD normal error "
+                                                 "against this mesh (else by agreement with M's "
+                                                 "polynomial-fit normals).")] = None,
+    eval_points: Annotated[int, typer.Option("--eval-points", help="Ground-truth points for --mesh.")] = 8192,
+    seed: SeedOpt = 0,
+    device: DeviceOpt = "cpu",
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Fine-tune a field so that its own autodiff normals become accurate.
+
+    Loss |F - M|^2 + lambda ||grad_AD F - grad_hat M||^2 with M the frozen input field
+    and grad_hat its polynomial-fit (or FD) gradient, computed once for a pool of points.
+    """
+    from hnf_cli.fields.checkpoint import load_checkpoint, save_checkpoint
+    from hnf_cli.io.outputs import check_output_path
+    from hnf_cli.training.finetune import FinetuneConfig, finetuned_checkpoint
+    from hnf_cli.training.finetune import finetune as run_finetune
+
+    def floats(text: str, name: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(",") if v.strip())
+        except ValueError:
+            raise HnfUsageError(f"{name} must be comma-separated numbers, got {text!r}") from None
+        if not values:
+            raise HnfUsageError(f"{name} is empty")
+        return values
+
+    if sigma is not None and sigmas is not None:
+        raise HnfUsageError("give --sigma or --sigmas, not both")
+    member_sigmas = floats(sigmas, "--sigmas") if sigmas else ((sigma,) if sigma is not None else (1e-2,))
+    member_hs = floats(hs, "--hs") if hs else (2 / 128,)
+    config = FinetuneConfig(sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr, lam=lam,
+                            batch=batch, pool_size=pool_size, k=k, sampler=sampler, seed=seed).validated()
+    check_output_path(output, force)
+    torch_device = resolve_device(device)
+    parent = load_checkpoint(checkpoint, torch_device)
+    reference = _load_truth(parent, mesh, eval_points, seed, torch_device, quiet) if mesh is not None else None
+    members = len(config.members)
+    with progress_bar("fine-tuning", members * config.steps, enabled=not quiet,
+                      extra="loss {task.fields[loss]:.3e}") as update:
+        def progress(member: int, step: int, value_term: float, gradient_term: float) -> None:
+            if step % 5 == 0 or step == config.steps:
+                update(member * config.steps + step, loss=value_term + config.lam * gradient_term)
+
+        result = run_finetune(parent, config, reference=reference, progress=progress,
+                              status=None if quiet else (lambda msg: stderr.print(f"[dim]{msg}[/]")))
+    sha = save_checkpoint(finetuned_checkpoint(result, parent), output, force=force)
+    summary = result.to_dict()
+    report = {"output": str(output), "sha256": sha, "parent": str(checkpoint), "parent_sha256": parent.sha256,
+              "target": result.target, "chosen": {result.parameter: result.value}, "criterion": result.criterion,
+              "ad_angle_before_deg": result.pre_error, "ad_angle_after_deg": result.error,
+              "improved": result.improved, "seconds": result.seconds,
+              "members": [{m["parameter"]: m["value"], "ad_angle_deg": m["error"], "seconds": m["seconds"]}
+                          for m in summary["members"]]}
+    if not result.improved:
+        stderr.print("[yellow]warning:[/] the fine-tuned field's autodiff normals are not better than the "
+                     "input's; try more --steps or a lower --lr", highlight=False, soft_wrap=True)
+    emit_report(report, as_json=as_json, title="hnf finetune")
 
 
 def _load_truth(ckpt, mesh: Path, n_points: int, seed: int, device, quiet: bool):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable
@@ -35,6 +36,26 @@ class TrainConfig:
     """Held-out near-surface points for the closing SDF error."""
     seed: int = 0
     """Seeds the weights, the pool and the batches."""
+    eikonal: float = 0.0
+    """Weight of the autodiff eikonal loss mean (|grad_AD F| - 1)^2 on each batch
+    (0: off; the paper's baseline used 1e-3). Needs a double backward per step."""
+    fd_eikonal: float = 0.0
+    """Weight of the finite-difference eikonal loss (Neuralangelo style) on each batch
+    (0: off; the paper used 1e-3). 2m extra evaluations per point, plain backward."""
+    fd_h: float = 2 / 256
+    """Central-difference step of the FD eikonal loss (normalised units; the paper
+    swept 2/2^i, 5 <= i <= 10)."""
+    reg_from_step: int | None = None
+    """Warm-start regularised training (paper appendix F): MSE only for this many
+    steps, then freeze a copy M of the field and continue with the gradient-matching
+    loss |F - M|^2 + reg_lambda ||grad_AD F - polyfit grad M||^2. None: off. The paper
+    found 0 unstable and larger values better (e.g. 40% of the steps)."""
+    reg_lambda: float = 1.0
+    """Weight of the gradient term of the regularised phase."""
+    reg_sigma: float = 1e-2
+    """Polynomial-fit width for M's target gradients (normalised units)."""
+    reg_k: int = 64
+    """Samples per query of M's polynomial fit (one shared Sobol stencil)."""
 
     def validated(self) -> TrainConfig:
         for name in ("steps", "batch", "pool_size", "holdout"):
@@ -44,6 +65,19 @@ class TrainConfig:
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
                 raise HnfUsageError(f"--{name.replace('_', '-')} must be a positive number, got {value}")
+        for name in ("eikonal", "fd_eikonal", "reg_lambda"):
+            value = getattr(self, name)
+            if not (value >= 0 and math.isfinite(value)):
+                raise HnfUsageError(f"--{name.replace('_', '-')} must be a number >= 0, got {value}")
+        for name in ("fd_h", "reg_sigma"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise HnfUsageError(f"--{name.replace('_', '-')} must be a positive number, got {value}")
+        if self.reg_from_step is not None and not 0 <= self.reg_from_step < self.steps:
+            raise HnfUsageError(f"--reg-from-step must be in [0, steps) = [0, {self.steps}), "
+                                f"got {self.reg_from_step}")
+        if isinstance(self.reg_k, bool) or int(self.reg_k) != self.reg_k or self.reg_k < 1:
+            raise HnfUsageError(f"--reg-k must be a positive integer, got {self.reg_k}")
         return self
 
 
@@ -67,11 +101,63 @@ def holdout_error(field: HybridField, pool: SdfPool, chunk: int = 2**15) -> floa
     return total / len(pool.holdout_points)
 
 
+REG_TARGET_POINTS = 2**16
+"""Pool points whose polynomial-fit targets the regularised phase precomputes."""
+
+
+@dataclass
+class _RegTargets:
+    """Frozen-field targets of the regularised phase, for a subset of the pool."""
+
+    points: torch.Tensor
+    values: torch.Tensor
+    gradients: torch.Tensor
+    seconds: float
+
+
+def _regularisation_targets(field: HybridField, pool: SdfPool, config: TrainConfig) -> _RegTargets:
+    """Freeze a copy M of ``field`` and compute M's values and polyfit gradients once,
+    on up to :data:`REG_TARGET_POINTS` pool points (a seeded random subset)."""
+    from hnf_cli.operators import polyfit_gradient
+
+    start = time.perf_counter()
+    frozen = copy.deepcopy(field).eval().requires_grad_(False)
+    device = pool.points.device
+    count = min(REG_TARGET_POINTS, len(pool.points))
+    gen = torch.Generator().manual_seed(config.seed + 2)
+    subset = torch.randperm(len(pool.points), generator=gen)[:count].to(device)
+    points = pool.points[subset]
+    with torch.no_grad():
+        values = torch.cat([frozen(points[i:i + 2**15]) for i in range(0, count, 2**15)])
+    gradients = polyfit_gradient(frozen, points, sigma=config.reg_sigma, k=config.reg_k, sampler="shared",
+                                 seed=config.seed)
+    return _RegTargets(points, values.detach(), gradients.detach(), time.perf_counter() - start)
+
+
+def _tail_mean(values: list[float]) -> float:
+    tail = values[-min(10, len(values)):]
+    return sum(tail) / len(tail)
+
+
 def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
               progress: ProgressFn | None = None) -> dict[str, Any]:
-    """Fit ``field`` to ``pool`` with MSE and Adam; return the training summary."""
+    """Fit ``field`` to ``pool`` with Adam; return the training summary.
+
+    The loss is the SDF MSE, plus ``eikonal`` x :func:`~hnf_cli.training.losses.eikonal_loss`
+    and ``fd_eikonal`` x :func:`~hnf_cli.training.losses.fd_eikonal_loss` on the batch
+    when those weights are > 0. With ``reg_from_step = s`` the MSE is replaced from step
+    ``s`` on by the gradient-matching loss against a frozen copy of the field taken at
+    step ``s`` (targets computed once, batches then drawn from those target points).
+    ``progress(step, total_loss)`` is called after every step. The summary's
+    ``final_losses`` holds each term's mean over its last (up to) 10 steps.
+    """
+    from hnf_cli.training.losses import eikonal_loss, fd_eikonal_loss, gradient_matching_loss, sdf_mse
+
     config = config.validated()
     device = next(field.parameters()).device
+    if config.reg_from_step is not None and config.reg_k <= field.config.dim + 1:
+        raise HnfUsageError(f"--reg-k must exceed {field.config.dim + 1} (the linear fit's coefficients), "
+                            f"got {config.reg_k}")
     pool = pool.to(device)
     optimizer = make_adam(list(field.parameters()), config.lr, device)
     decay = (config.lr_final / config.lr) ** (1.0 / max(config.steps - 1, 1))
@@ -79,27 +165,54 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
     generator = torch.Generator(device=device).manual_seed(config.seed + 1)
     field.train()
     losses: list[float] = []
+    terms: dict[str, list[float]] = {}
+    reg: _RegTargets | None = None
     start = time.perf_counter()
     for step in range(config.steps):
-        idx = torch.randint(len(pool.points), (config.batch,), generator=generator, device=device)
-        loss = torch.mean((field(pool.points[idx]) - pool.sdf[idx]) ** 2)
+        if config.reg_from_step is not None and step == config.reg_from_step:
+            reg = _regularisation_targets(field, pool, config)
+        parts: dict[str, torch.Tensor] = {}
+        if reg is None:
+            idx = torch.randint(len(pool.points), (config.batch,), generator=generator, device=device)
+            points = pool.points[idx]
+            parts["mse"] = sdf_mse(field(points), pool.sdf[idx])
+            loss = parts["mse"]
+        else:
+            idx = torch.randint(len(reg.points), (config.batch,), generator=generator, device=device)
+            points = reg.points[idx]
+            loss, parts["consistency"], parts["gradient"] = gradient_matching_loss(
+                field, points, reg.values[idx], reg.gradients[idx], config.reg_lambda)
+        if config.eikonal > 0:
+            parts["eikonal"] = eikonal_loss(field, points)
+            loss = loss + config.eikonal * parts["eikonal"]
+        if config.fd_eikonal > 0:
+            parts["fd_eikonal"] = fd_eikonal_loss(field, points, config.fd_h)
+            loss = loss + config.fd_eikonal * parts["fd_eikonal"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         scheduler.step()
         value = float(loss.detach())
         losses.append(value)
+        for name, term in parts.items():
+            terms.setdefault(name, []).append(float(term.detach()))
         if not math.isfinite(value):
             raise HnfUsageError(f"training diverged at step {step} (loss {value}); lower --lr")
         if progress is not None:
             progress(step + 1, value)
     seconds = time.perf_counter() - start
     field.eval()
-    tail = losses[-min(10, len(losses)):]
-    return {
+    summary: dict[str, Any] = {
         "config": asdict(config),
         "seconds": seconds,
         "steps_per_second": config.steps / seconds,
-        "final_loss": sum(tail) / len(tail),
+        "final_loss": _tail_mean(losses),
         "sdf_mae_holdout": holdout_error(field, pool),
+        "losses_used": list(terms),
+        "final_losses": {name: _tail_mean(values) for name, values in terms.items()},
     }
+    if reg is not None:
+        summary["regularisation"] = {"from_step": config.reg_from_step, "target_points": len(reg.points),
+                                     "targets_seconds": reg.seconds, "sigma": config.reg_sigma,
+                                     "k": config.reg_k, "lambda": config.reg_lambda, "sampler": "shared"}
+    return summary

@@ -1,0 +1,584 @@
+"""Fine-tune a pre-trained hybrid field so that its autodiff gradient is accurate
+(paper section 3.3 and appendix A.4; the ``hnf finetune`` job).
+
+Given the frozen pre-trained field ``M``, each ensemble member ``F`` starts as a copy of
+``M`` and minimises (eq. 3)::
+
+    |F(x) - M(x)|^2 + lam * ||grad_AD F(x) - g_hat(x)||^2
+
+with ``g_hat`` the polynomial-fit (or central-difference) gradient of ``M``.  ``M`` is
+frozen, so the targets are computed once per member, on a pool of points drawn from M's
+own surface "as in training" (no mesh needed); batches are then drawn from that pool.
+One member is trained per sigma (or FD step h); the best one is kept, judged by the
+mean angle of its AD normals against either a reference (``"mesh"``: ground-truth
+normals) or, without one, the polynomial-fit normals of ``M`` on held-out level-set
+points (``"polyfit-agreement"``: Sobol sampler, k = 256, one fixed sigma for all members).
+
+The pre-trained field passed in is never modified: everything works on deep copies.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import statistics
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.evaluation.metrics import normal_metrics
+from hnf_cli.fields.checkpoint import Checkpoint
+from hnf_cli.fields.level_set import sample_zero_level_set
+from hnf_cli.geometry.sdf_samples import NEAR_SURFACE_STD, mix_counts
+from hnf_cli.operators import autodiff_gradient, finite_difference_gradient, polyfit_gradient
+from hnf_cli.operators.sampling import SAMPLERS
+from hnf_cli.training.losses import gradient_matching_loss
+from hnf_cli.training.train import make_adam
+
+__all__ = [
+    "CRITERIA",
+    "FD_STEPS",
+    "TARGETS",
+    "FinetuneConfig",
+    "FinetuneResult",
+    "MemberSummary",
+    "SelectionSet",
+    "ad_normal_error",
+    "compute_targets",
+    "finetune",
+    "finetune_pool",
+    "finetuned_checkpoint",
+    "selection_set",
+]
+
+TARGETS: tuple[str, ...] = ("polyfit", "fd")
+"""Operators that can supply the target gradients ``g_hat``."""
+
+FD_STEPS: tuple[float, ...] = tuple(2 / 2**i for i in range(5, 10))
+"""The paper's ensemble of FD stencil sizes, {2/2^i : 5 <= i <= 9} (normalised frame)."""
+
+CRITERIA: tuple[str, ...] = ("mesh", "polyfit-agreement")
+"""Names of the member-selection criteria (see :func:`selection_set`)."""
+
+ProgressFn = Callable[[int, int, float, float], object]
+"""``progress(member_index, step, value_term, gradient_term)``, after every step (1-based)."""
+StatusFn = Callable[[str], object]
+"""``status(message)``: one short line when a stage starts (pool, targets, member...)."""
+
+_FORWARD_CHUNK = 2**15
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Settings of fine-tuning (saved in the fine-tuned checkpoint's training summary)."""
+
+    sigmas: tuple[float, ...] = (1e-2,)
+    """Ensemble of polynomial-fit widths, one member each (normalised units; the paper
+    ensembled over [1e-3, 1e-2]). Used when ``target`` is ``polyfit``; its median is
+    also the judge's sigma unless ``judge_sigma`` is set."""
+    target: str = "polyfit"
+    """Operator of the target gradients: ``polyfit`` (local linear fit of M) or ``fd``
+    (central differences of M, one member per step in ``hs``)."""
+    hs: tuple[float, ...] = (2 / 128,)
+    """Ensemble of FD steps for ``target = fd`` (the paper: :data:`FD_STEPS`)."""
+    steps: int = 300
+    """Adam steps per member (the paper: 4000 on a GPU)."""
+    lr: float = 2e-3
+    """Constant Adam learning rate."""
+    lam: float = 1.0
+    """Weight of the gradient-matching term against the consistency term."""
+    batch: int = 4096
+    """Points per step, drawn with replacement from the pool."""
+    pool_size: int = 2**16
+    """Pool points (and targets) per member: 1/2 on M's zero level set, 3/8 near it,
+    1/8 uniform in the cube."""
+    k: int = 64
+    """Samples per query of the polynomial-fit targets."""
+    sampler: str = "shared"
+    """Sampler of the polynomial-fit targets: ``shared`` (one Sobol stencil; the fit
+    is a matrix product), ``sobol`` or ``iid``."""
+    seed: int = 0
+    """Seeds the pool, the selection points, the target samplers and the batches
+    (every member sees the same batch indices)."""
+    holdout: int = 4096
+    """Held-out points on M's zero level set for the ``polyfit-agreement`` criterion."""
+    judge_sigma: float | None = None
+    """Sigma of the ``polyfit-agreement`` judge (None: the median of ``sigmas``)."""
+    judge_k: int = 256
+    """Samples per query of the judge's polynomial fit (Sobol sampler)."""
+    eval_every: int | None = None
+    """Steps between points of each member's accuracy-vs-time curve (None:
+    ``max(1, steps // 10)``)."""
+    curve_points: int = 4096
+    """Selection points used for the curve (the first ones); the final member error
+    uses the whole selection set."""
+
+    @property
+    def parameter(self) -> str:
+        """Name of the ensemble's length parameter: ``sigma`` or ``h``."""
+        return "sigma" if self.target == "polyfit" else "h"
+
+    @property
+    def members(self) -> tuple[float, ...]:
+        """The ensemble's parameter values, one per member."""
+        return tuple(self.sigmas if self.target == "polyfit" else self.hs)
+
+    @property
+    def judge(self) -> float:
+        """Sigma of the ``polyfit-agreement`` judge."""
+        return float(self.judge_sigma) if self.judge_sigma is not None else float(statistics.median(self.sigmas))
+
+    @property
+    def curve_every(self) -> int:
+        return self.eval_every if self.eval_every is not None else max(1, self.steps // 10)
+
+    def validated(self) -> FinetuneConfig:
+        """Return a checked copy (sequences as tuples of floats); raise HnfUsageError."""
+        if self.target not in TARGETS:
+            raise HnfUsageError(f"unknown fine-tuning target {self.target!r}; choose one of: {', '.join(TARGETS)}")
+        sigmas = _lengths(self.sigmas, "--sigmas")
+        hs = _lengths(self.hs, "--hs")
+        for name in ("steps", "batch", "pool_size", "k", "holdout", "judge_k", "curve_points"):
+            _positive_int(getattr(self, name), name)
+        if self.eval_every is not None:
+            _positive_int(self.eval_every, "eval_every")
+        for name in ("lr", "lam"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise HnfUsageError(f"--{name} must be a positive number, got {value!r}")
+        if self.judge_sigma is not None:
+            _lengths((self.judge_sigma,), "--judge-sigma")
+        if self.sampler not in SAMPLERS:
+            raise HnfUsageError(f"unknown sampler {self.sampler!r}; choose one of: {', '.join(SAMPLERS)}")
+        if self.k <= 4 or self.judge_k <= 4:
+            raise HnfUsageError(f"k must exceed the 4 coefficients of a linear fit in 3D, got k={self.k}, "
+                                f"judge_k={self.judge_k}")
+        if isinstance(self.seed, bool) or int(self.seed) != self.seed:
+            raise HnfUsageError(f"--seed must be an integer, got {self.seed!r}")
+        return replace(self, sigmas=sigmas, hs=hs)
+
+
+def _lengths(values: Iterable[float] | float, name: str) -> tuple[float, ...]:
+    if isinstance(values, (int, float)):
+        values = (values,)
+    try:
+        out = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise HnfUsageError(f"{name} must be numbers, got {values!r}") from None
+    if not out:
+        raise HnfUsageError(f"{name} needs at least one value")
+    bad = [v for v in out if not (math.isfinite(v) and v > 0)]
+    if bad:
+        raise HnfUsageError(f"{name} values must be finite and > 0, got {bad[0]!r}")
+    return out
+
+
+def _positive_int(value: Any, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise HnfUsageError(f"--{name.replace('_', '-')} must be a positive integer, got {value!r}")
+
+
+# --------------------------------------------------------------------------- data
+
+
+def _field_dim(field_m: Callable, default: int = 3) -> int:
+    config = getattr(field_m, "config", None)
+    return int(getattr(config, "dim", default))
+
+
+_LEVEL_SET_CHUNK = 2**14
+_CHUNK_SEED_STRIDE = 104729
+
+
+def _level_set_points(field_m: Callable, count: int, dim: int, seed: int,
+                      device: str | torch.device) -> torch.Tensor:
+    """``count`` points on M's zero level set, found in rounds of at most 2^14 points
+    (one :func:`sample_zero_level_set` call each, with its own seed), so that a large
+    pool never runs into that function's cap on candidate batches."""
+    parts = []
+    for i, start in enumerate(range(0, count, _LEVEL_SET_CHUNK)):
+        n = min(_LEVEL_SET_CHUNK, count - start)
+        parts.append(sample_zero_level_set(field_m, n, dim=dim, seed=seed + _CHUNK_SEED_STRIDE * i,
+                                           device=device).float())
+    return torch.cat(parts)
+
+
+def finetune_pool(field_m: Callable[[torch.Tensor], torch.Tensor], count: int, seed: int = 0,
+                  device: str | torch.device = "cpu", *, dim: int | None = None) -> torch.Tensor:
+    """Fine-tuning points drawn "as in training" from M's own surface.
+
+    Parameters
+    ----------
+    field_m
+        The (frozen) pre-trained field, normalised frame.
+    count
+        Number of points.
+    seed
+        Seeds the level-set search, the noise and the uniform points.
+    device
+        Device of the returned points.
+    dim
+        Spatial dimension (default: ``field_m.config.dim``, else 3).
+
+    Returns
+    -------
+    torch.Tensor
+        ``(count, dim)`` float32, in the mix of
+        :func:`~hnf_cli.geometry.sdf_samples.mix_counts`: the first 1/2 on M's zero
+        level set; the next 3/8 are the first of those points plus N(0, 0.01^2) noise
+        (clamped to the cube; reusing them saves ~40% of the level-set search, the
+        pool's main cost); the last 1/8 uniform in [-1, 1]^dim.
+    """
+    _positive_int(count, "pool_size")
+    dim = _field_dim(field_m) if dim is None else dim
+    on, near, uniform = mix_counts(count)
+    surface = _level_set_points(field_m, max(on, 1), dim, seed, device)
+    gen = torch.Generator().manual_seed(seed + 1)
+    noise = torch.randn(near, dim, generator=gen) * NEAR_SURFACE_STD
+    near_pts = (surface[:near] + noise.to(surface.device)).clamp(-1, 1)
+    uni = (torch.rand(uniform, dim, generator=gen) * 2 - 1).to(surface.device)
+    return torch.cat([surface[:on], near_pts, uni]).to(device)
+
+
+@torch.no_grad()
+def _values(field_m: Callable, points: torch.Tensor) -> torch.Tensor:
+    return torch.cat([field_m(points[i:i + _FORWARD_CHUNK]).reshape(-1)
+                      for i in range(0, len(points), _FORWARD_CHUNK)])
+
+
+def compute_targets(field_m: Callable[[torch.Tensor], torch.Tensor], points: torch.Tensor, *,
+                    target: str = "polyfit", value: float, k: int = 64, sampler: str = "shared",
+                    seed: int = 0, progress: Callable[[int], object] | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Targets of the fine-tuning loss, computed once (M is frozen).
+
+    Parameters
+    ----------
+    field_m
+        The frozen pre-trained field M.
+    points
+        ``(P, m)`` pool points.
+    target
+        ``polyfit`` (linear fit, width ``value`` = sigma, ``k`` samples from ``sampler``)
+        or ``fd`` (central differences, step ``value`` = h; ``k``/``sampler`` unused).
+    seed
+        Seed of the fit's sampler.
+    progress
+        Called with the number of finished points (per chunk of the operator).
+
+    Returns
+    -------
+    tuple of torch.Tensor
+        ``values`` ``(P,)`` = M(x) and ``gradients`` ``(P, m)`` = g_hat(x), detached.
+    """
+    if target == "polyfit":
+        grads = polyfit_gradient(field_m, points, sigma=value, k=k, sampler=sampler, seed=seed, progress=progress)
+    elif target == "fd":
+        grads = finite_difference_gradient(field_m, points, h=value, progress=progress)
+    else:
+        raise HnfUsageError(f"unknown fine-tuning target {target!r}; choose one of: {', '.join(TARGETS)}")
+    return _values(field_m, points).detach(), grads.detach()
+
+
+# ---------------------------------------------------------------------- selection
+
+
+@dataclass
+class SelectionSet:
+    """Points and normals that members are judged on (normalised frame)."""
+
+    points: torch.Tensor
+    """``(N, m)`` points on the field's device."""
+    normals: np.ndarray
+    """``(N, m)`` reference normals."""
+    criterion: str
+    """``mesh`` (ground truth given) or ``polyfit-agreement`` (M's own smoothed normals)."""
+    seconds: float = 0.0
+    """Time spent building it."""
+
+
+def selection_set(field_m: Callable[[torch.Tensor], torch.Tensor], config: FinetuneConfig,
+                  reference: Any = None, device: str | torch.device = "cpu") -> SelectionSet:
+    """The points and normals that judge the members.
+
+    With ``reference`` (an object with ``.points``, normalised torch ``(N, m)``, and
+    ``.normals`` ``(N, m)``, e.g. :class:`~hnf_cli.evaluation.evaluate.GroundTruthInField`)
+    the criterion is ``mesh``. Otherwise ``config.holdout`` points on M's zero level set
+    (a seed different from the pool's) with M's polynomial-fit normals (Sobol sampler,
+    ``config.judge_k`` samples, sigma ``config.judge``): ``polyfit-agreement``.
+    """
+    start = time.perf_counter()
+    if reference is not None:
+        points = torch.as_tensor(reference.points).float().to(device)
+        normals = reference.normals
+        normals = normals.detach().cpu().numpy() if isinstance(normals, torch.Tensor) else np.asarray(normals)
+        if points.ndim != 2 or normals.shape != tuple(points.shape) or len(points) == 0:
+            raise HnfUsageError(f"reference points {tuple(points.shape)} and normals {normals.shape} must be "
+                                "matching non-empty (N, m) arrays")
+        return SelectionSet(points, normals.astype(np.float64), "mesh", time.perf_counter() - start)
+    points = _level_set_points(field_m, config.holdout, _field_dim(field_m), config.seed + 7919, device)
+    judge = polyfit_gradient(field_m, points, sigma=config.judge, k=config.judge_k, sampler="sobol",
+                             seed=config.seed)
+    return SelectionSet(points, judge.double().cpu().numpy(), "polyfit-agreement", time.perf_counter() - start)
+
+
+def ad_normal_error(field_f: Callable[[torch.Tensor], torch.Tensor], selection: SelectionSet,
+                    limit: int | None = None) -> dict[str, Any]:
+    """Normal metrics (``ang_deg``, ``aa1``, ``aa2``, ``l2``, ...) of the AD gradient of
+    ``field_f`` on the (first ``limit``) selection points."""
+    points = selection.points if limit is None else selection.points[:limit]
+    grad = autodiff_gradient(field_f, points)
+    return normal_metrics(grad.detach().double().cpu().numpy(), selection.normals[:len(points)])
+
+
+# ------------------------------------------------------------------------ results
+
+
+@dataclass
+class MemberSummary:
+    """One ensemble member: its parameter, losses, error and timings."""
+
+    index: int
+    parameter: str
+    value: float
+    error: float
+    """Mean AD normal angle (degrees) on the whole selection set (inf if diverged)."""
+    metrics: dict[str, Any]
+    final_loss: float
+    final_value_term: float
+    final_gradient_term: float
+    """Means over the last (up to) 10 steps."""
+    targets_seconds: float
+    train_seconds: float
+    seconds: float
+    """targets + training, evaluations excluded."""
+    seconds_per_step: float
+    curve: list[tuple[float, int, float]]
+    """(seconds, step, mean angle on ``curve_points`` points); seconds since the member
+    started, targets included, evaluations excluded; step 0 is M itself."""
+    value_terms: list[float] = field(default_factory=list)
+    gradient_terms: list[float] = field(default_factory=list)
+    diverged: bool = False
+    steps_done: int = 0
+
+    def to_dict(self, history: bool = False) -> dict[str, Any]:
+        data = asdict(self)
+        data["curve"] = [list(c) for c in self.curve]
+        if not history:
+            data.pop("value_terms")
+            data.pop("gradient_terms")
+        return data
+
+
+@dataclass
+class FinetuneResult:
+    """Outcome of :func:`finetune`."""
+
+    field: torch.nn.Module
+    """The best member (a new module; trainable copy of M's architecture)."""
+    parameter: str
+    """``sigma`` (polyfit targets) or ``h`` (FD targets)."""
+    value: float
+    """The best member's sigma or h."""
+    best_index: int
+    members: list[MemberSummary]
+    criterion: str
+    """``mesh`` or ``polyfit-agreement``."""
+    pre_error: float
+    """Mean AD normal angle of M under the same criterion (degrees)."""
+    pre_metrics: dict[str, Any]
+    seconds: float
+    """Total wall time of :func:`finetune`."""
+    setup_seconds: float
+    """Pool + selection set + M's error."""
+    config: FinetuneConfig
+    target: str = "polyfit"
+
+    @property
+    def best(self) -> MemberSummary:
+        return self.members[self.best_index]
+
+    @property
+    def error(self) -> float:
+        """The best member's mean AD normal angle (degrees)."""
+        return self.best.error
+
+    @property
+    def improved(self) -> bool:
+        """Whether the best member beats M under the criterion (short runs may not:
+        Adam's first steps at lr 2e-3 raise the error before it falls)."""
+        return self.error < self.pre_error
+
+    def to_dict(self, history: bool = False) -> dict[str, Any]:
+        """Plain data (JSON / checkpoint safe); ``history`` adds the per-step losses."""
+        return {
+            "kind": "finetune",
+            "target": self.target,
+            "parameter": self.parameter,
+            "value": self.value,
+            "best_index": self.best_index,
+            "criterion": self.criterion,
+            "pre_error_deg": self.pre_error,
+            "post_error_deg": self.error,
+            "improved": self.improved,
+            "pre_metrics": self.pre_metrics,
+            "post_metrics": self.best.metrics,
+            "seconds": self.seconds,
+            "setup_seconds": self.setup_seconds,
+            "members": [m.to_dict(history) for m in self.members],
+            "config": asdict(self.config),
+        }
+
+
+def finetuned_checkpoint(result: FinetuneResult, parent: Checkpoint) -> Checkpoint:
+    """A checkpoint of the best member, with ``parent``'s frame and a link to it."""
+    return Checkpoint(field=result.field, center=list(parent.center), scale=parent.scale,
+                      source=parent.source, training=result.to_dict(),
+                      parent={"sha256": parent.sha256, "parent": parent.parent})
+
+
+# ------------------------------------------------------------------------- driver
+
+
+def _tail(values: list[float]) -> float:
+    if not values:
+        return math.nan
+    tail = values[-min(10, len(values)):]
+    return sum(tail) / len(tail)
+
+
+def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch.Tensor,
+                  selection: SelectionSet, curve_start: float, config: FinetuneConfig,
+                  device: torch.device, progress: ProgressFn | None, status: StatusFn | None
+                  ) -> tuple[MemberSummary, torch.nn.Module | None]:
+    clock = time.perf_counter()
+    if status is not None:
+        status(f"member {index + 1}/{len(config.members)}: targets ({config.parameter} = {value:g})")
+    values, grads = compute_targets(frozen, pool, target=config.target, value=value, k=config.k,
+                                    sampler=config.sampler, seed=config.seed)
+    targets_seconds = time.perf_counter() - clock
+    model = copy.deepcopy(frozen).requires_grad_(True).train()
+    optimizer = make_adam(list(model.parameters()), config.lr, device)
+    generator = torch.Generator(device=device).manual_seed(config.seed)
+    curve: list[tuple[float, int, float]] = [(targets_seconds, 0, curve_start)]
+    value_terms: list[float] = []
+    gradient_terms: list[float] = []
+    totals: list[float] = []
+    train_seconds = 0.0
+    diverged = False
+    if status is not None:
+        status(f"member {index + 1}/{len(config.members)}: training {config.steps} steps")
+    for step in range(1, config.steps + 1):
+        tick = time.perf_counter()
+        idx = torch.randint(len(pool), (config.batch,), generator=generator, device=device)
+        total, v_term, g_term = gradient_matching_loss(model, pool[idx], values[idx], grads[idx], config.lam)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        t, v, g = float(total.detach()), float(v_term.detach()), float(g_term.detach())
+        train_seconds += time.perf_counter() - tick
+        totals.append(t)
+        value_terms.append(v)
+        gradient_terms.append(g)
+        if progress is not None:
+            progress(index, step, v, g)
+        if not math.isfinite(t):
+            diverged = True
+            break
+        if step % config.curve_every == 0 or step == config.steps:
+            model.eval()
+            err = ad_normal_error(model, selection, config.curve_points)["ang_deg"]
+            model.train()
+            curve.append((targets_seconds + train_seconds, step, err))
+    model.eval()
+    if diverged:
+        metrics: dict[str, Any] = {"ang_deg": math.inf}
+    else:
+        metrics = ad_normal_error(model, selection)
+    error = float(metrics["ang_deg"])
+    if not math.isfinite(error):
+        diverged = True
+        error = math.inf
+    summary = MemberSummary(
+        index=index, parameter=config.parameter, value=value, error=error, metrics=metrics,
+        final_loss=_tail(totals), final_value_term=_tail(value_terms), final_gradient_term=_tail(gradient_terms),
+        targets_seconds=targets_seconds, train_seconds=train_seconds, seconds=targets_seconds + train_seconds,
+        seconds_per_step=train_seconds / max(len(totals), 1), curve=curve, value_terms=value_terms,
+        gradient_terms=gradient_terms, diverged=diverged, steps_done=len(totals))
+    return summary, (None if diverged else model)
+
+
+def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: FinetuneConfig | None = None, *,
+             reference: Any = None, progress: ProgressFn | None = None,
+             status: StatusFn | None = None) -> FinetuneResult:
+    """Fine-tune an ensemble of copies of M and keep the best one.
+
+    Parameters
+    ----------
+    checkpoint_or_field_m
+        A :class:`~hnf_cli.fields.checkpoint.Checkpoint` or the field M itself (a torch
+        module in the normalised frame). It is never modified.
+    config
+        :class:`FinetuneConfig` (default settings when None).
+    reference
+        Optional ground truth in the field's frame (``.points`` torch ``(N, m)``,
+        ``.normals`` ``(N, m)``), e.g. from
+        :func:`~hnf_cli.evaluation.evaluate.ground_truth_in_field`; selects members by
+        their AD normal error against it (``mesh``). Without it: ``polyfit-agreement``.
+    progress
+        ``progress(member_index, step, value_term, gradient_term)`` after every step.
+    status
+        ``status(message)`` when a stage starts (for spinners / logs).
+
+    Returns
+    -------
+    FinetuneResult
+        The best member's field and the summaries of all members.
+
+    Raises
+    ------
+    HnfUsageError
+        Bad settings.
+    HnfError
+        Every member diverged, or M has no zero level set in the cube.
+    """
+    started = time.perf_counter()
+    config = (config or FinetuneConfig()).validated()
+    field_m = checkpoint_or_field_m.field if isinstance(checkpoint_or_field_m, Checkpoint) else checkpoint_or_field_m
+    if not isinstance(field_m, torch.nn.Module) or next(field_m.parameters(), None) is None:
+        raise HnfUsageError("fine-tuning needs a checkpoint or a torch module with parameters")
+    device = next(field_m.parameters()).device
+    frozen = copy.deepcopy(field_m).eval().requires_grad_(False)
+    if status is not None:
+        status(f"sampling {config.pool_size} points on the field's surface")
+    pool = finetune_pool(frozen, config.pool_size, config.seed, device)
+    if status is not None:
+        status("preparing the selection set" + ("" if reference is not None else " (M's polyfit normals)"))
+    selection = selection_set(frozen, config, reference, device)
+    pre_metrics = ad_normal_error(frozen, selection)
+    curve_start = (pre_metrics["ang_deg"] if config.curve_points >= len(selection.points)
+                   else ad_normal_error(frozen, selection, config.curve_points)["ang_deg"])
+    setup_seconds = time.perf_counter() - started
+
+    members: list[MemberSummary] = []
+    best_field: torch.nn.Module | None = None
+    best_index = -1
+    for index, value in enumerate(config.members):
+        summary, model = _train_member(frozen, index, value, pool, selection, curve_start, config, device,
+                                       progress, status)
+        members.append(summary)
+        if model is not None and (best_index < 0 or summary.error < members[best_index].error):
+            best_index, best_field = index, model
+        del model
+    if best_field is None:
+        raise HnfError(f"every fine-tuning member diverged (lr {config.lr}, lam {config.lam}); lower --lr or --lam")
+    return FinetuneResult(field=best_field, parameter=config.parameter, value=members[best_index].value,
+                          best_index=best_index, members=members, criterion=selection.criterion,
+                          pre_error=float(pre_metrics["ang_deg"]), pre_metrics=pre_metrics,
+                          seconds=time.perf_counter() - started, setup_seconds=setup_seconds, config=config,
+                          target=config.target)

@@ -1,0 +1,72 @@
+"""`hnf finetune` and the training baselines from the command line."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from hnf_cli.fields.checkpoint import load_checkpoint
+from tests.conftest import assert_one_line_error, run_cli
+
+FAST_TRAIN = ["--steps", "40", "--batch", "1024", "--pool-size", "8192", "--log2-table-size", "14", "--quiet"]
+FAST_TUNE = ["--steps", "3", "--pool-size", "1024", "--batch", "256", "--k", "16", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def parent(tmp_path_factory):
+    from hnf_cli.cli import main
+
+    path = tmp_path_factory.mktemp("ft") / "sphere.ckpt"
+    assert main(["train", "--shape", "sphere", "-o", str(path), *FAST_TRAIN]) == 0
+    return path
+
+
+def test_finetune_writes_child_checkpoint(tmp_path, capsys, parent):
+    out = tmp_path / "tuned.ckpt"
+    code, stdout, err = run_cli(["finetune", parent, "-o", out, "--sigmas", "0.01,0.02", *FAST_TUNE, "--json"],
+                                capsys)
+    assert code == 0, err
+    report = json.loads(stdout)
+    assert report["criterion"] == "polyfit-agreement" and len(report["members"]) == 2
+    child = load_checkpoint(out)
+    assert child.parent["sha256"] == load_checkpoint(parent).sha256
+    assert child.training["kind"] == "finetune" and child.training["config"]["steps"] == 3
+    assert child.training["value"] in (0.01, 0.02)
+    assert child.center == load_checkpoint(parent).center
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--sigma", "0"], "sigma"),
+    (["--sigma", "0.01", "--sigmas", "0.01,0.02"], "not both"),
+    (["--sigmas", "a,b"], "--sigmas"),
+    (["--target", "magic"], "target"),
+    (["--steps", "0"], "steps"),
+    (["--lr", "-1"], "lr"),
+])
+def test_finetune_bad_options(tmp_path, capsys, parent, args, needle):
+    out = tmp_path / "t.ckpt"
+    code, _, err = run_cli(["finetune", parent, "-o", out, *FAST_TUNE, *args], capsys)
+    assert_one_line_error(code, err, 2, needle)
+    assert not out.exists()
+
+
+def test_finetune_refuses_existing_output_and_bad_parent(tmp_path, capsys, parent):
+    out = tmp_path / "t.ckpt"
+    out.write_bytes(b"keep")
+    code, _, err = run_cli(["finetune", parent, "-o", out, *FAST_TUNE], capsys)
+    assert_one_line_error(code, err, 2, "--force")
+    assert out.read_bytes() == b"keep"
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    code, _, err = run_cli(["finetune", bad, "-o", tmp_path / "x.ckpt", *FAST_TUNE], capsys)
+    assert_one_line_error(code, err, 1, "bad.ckpt")
+
+
+@pytest.mark.parametrize("extra", [["--eikonal", "1e-3"], ["--fd-eikonal", "1e-3", "--fd-h", "0.01"],
+                                   ["--reg-from-step", "20"]])
+def test_train_baselines(tmp_path, capsys, extra):
+    out = tmp_path / "b.ckpt"
+    code, stdout, err = run_cli(["train", "--shape", "sphere", "-o", out, *FAST_TRAIN, *extra, "--json"], capsys)
+    assert code == 0, err
+    assert len(json.loads(stdout)["losses_used"]) >= 2
