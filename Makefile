@@ -51,8 +51,8 @@ EVAL_OPTS  := --eval-points 262144 --mc-resolution 256
 else
 TRAIN_OPTS :=
 SWEEP_OPTS := --eval-points 2048 --fine 8
-AUX_SWEEP  := --eval-points 2048 --fine 0
-EVAL_OPTS  := --eval-points 16384 --mc-resolution 128
+AUX_SWEEP  := --eval-points 1024 --fine 0
+EVAL_OPTS  := --eval-points 8192 --mc-resolution 128
 endif
 
 table1: $(T1)/table1.md
