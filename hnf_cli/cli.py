@@ -15,7 +15,15 @@ import numpy as np
 import typer
 
 from hnf_cli import __version__
-from hnf_cli.cli_support import emit_report, fail, handle_errors, progress_bar, resolve_device, stderr
+from hnf_cli.cli_support import (
+    emit_report,
+    fail,
+    handle_errors,
+    progress_bar,
+    require_positive,
+    resolve_device,
+    stderr,
+)
 from hnf_cli.errors import HnfError, HnfUsageError
 
 app = typer.Typer(
@@ -442,6 +450,30 @@ def _load_truth(ckpt, mesh: Path, n_points: int, seed: int, device, quiet: bool)
     return ground_truth_in_field(ckpt, truth, device)
 
 
+def _check_fit_k(k: int, degree: int) -> None:
+    """Refuse a k that does not exceed the number of coefficients of a 3D fit."""
+    from hnf_cli.operators.polyfit import n_coefficients
+
+    need = n_coefficients(3, degree)
+    if k <= need:
+        raise HnfUsageError(f"--k {k} is too small: the fit has {need} coefficients, so k must exceed it")
+
+
+def _prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], force: bool, device: str,
+                      eval_points: int, seed: int, quiet: bool):
+    """Checks and loading shared by evaluate and sweep-sigma: (checkpoint, truth, device)."""
+    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.io.outputs import check_output_path
+
+    for path in outputs:
+        check_output_path(path, force)
+    if not mesh.exists():
+        raise HnfError(f"mesh {mesh} does not exist")
+    torch_device = resolve_device(device)
+    ckpt = load_checkpoint(checkpoint, torch_device)
+    return ckpt, _load_truth(ckpt, mesh, eval_points, seed, torch_device, quiet), torch_device
+
+
 EvalPointsOpt = Annotated[int, typer.Option("--eval-points", help="Ground-truth surface samples (the paper: "
                                             "2^18).")]
 
@@ -496,35 +528,25 @@ def evaluate(
         parse_methods,
         settings_dict,
     )
-    from hnf_cli.fields.checkpoint import load_checkpoint
-    from hnf_cli.io.outputs import check_output_path, write_json_report
+    from hnf_cli.io.outputs import write_json_report
     from hnf_cli.query import OperatorOptions, check_options
 
     method_list = parse_methods(methods)
     curv_list = parse_methods(curvature_methods, CURVATURE_METHODS) if curvature_methods.strip() else []
-    for value, name in ((sigma, "--sigma"), (gad_sigma, "--gad-sigma"), (h, "--h"), (sfd_h, "--sfd-h"),
-                        (curvature_sigma, "--curvature-sigma"), (curvature_h, "--curvature-h"),
-                        (fscore_tau, "--fscore-tau")):
-        check_options(OperatorOptions(sigma=value if "sigma" in name else 1e-2, h=value if "sigma" not in name
-                                      else 0.01, k=k, sampler=sampler, degree=degree, chunk=chunk))
+    for name, value in (("--sigma", sigma), ("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h),
+                        ("--curvature-sigma", curvature_sigma), ("--curvature-h", curvature_h),
+                        ("--fscore-tau", fscore_tau)):
+        require_positive(name, value)
+    check_options(OperatorOptions(k=k, sampler=sampler, degree=degree, chunk=chunk))
     if mc_resolution < 8:
         raise HnfUsageError(f"--mc-resolution must be at least 8, got {mc_resolution}")
     if "polyfit" in method_list or "polyfit" in curv_list or "gad" in method_list:
-        from hnf_cli.operators.polyfit import n_coefficients
-
-        need = n_coefficients(3, 2 if "polyfit" in curv_list or degree == 2 else 1)
-        if k <= need:
-            raise HnfUsageError(f"--k {k} is too small: the fit has {need} coefficients, so k must exceed it")
+        _check_fit_k(k, 2 if "polyfit" in curv_list or degree == 2 else 1)
     out = output if output is not None else Path(f"{checkpoint.stem}-eval.json")
     md_path = out.with_suffix(".md")
-    check_output_path(out, force)
-    check_output_path(md_path, force)
-    if not mesh.exists():
-        raise HnfError(f"mesh {mesh} does not exist")
-    torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, torch_device)
     started = time.perf_counter()
-    truth = _load_truth(ckpt, mesh, eval_points, seed, torch_device, quiet)
+    ckpt, truth, torch_device = _prepare_mesh_job(checkpoint, mesh, (out, md_path), force, device, eval_points,
+                                                  seed, quiet)
     settings = MethodSettings(polyfit_sigma=sigma, gad_sigma=gad_sigma, fd_h=h, sfd_h=sfd_h,
                               curvature_sigma=curvature_sigma, curvature_h=curvature_h, k=k, sampler=sampler,
                               degree=degree, seed=seed, chunk=chunk)
@@ -625,8 +647,7 @@ def sweep_sigma(
         settings_dict,
     )
     from hnf_cli.evaluation.sweep import H_GRID, SIGMA_GRID, plot_sweep, telescopic_search
-    from hnf_cli.fields.checkpoint import load_checkpoint
-    from hnf_cli.io.outputs import atomic_output, check_output_path, write_json_report
+    from hnf_cli.io.outputs import atomic_output, write_json_report
 
     if target not in ("normals", "curvature"):
         raise HnfUsageError(f"unknown --target {target!r}; choose normals or curvature")
@@ -636,21 +657,12 @@ def sweep_sigma(
     if fine < 0:
         raise HnfUsageError(f"--fine must be >= 0, got {fine}")
     if method in ("polyfit", "gad"):
-        from hnf_cli.operators.polyfit import n_coefficients
-
-        need = n_coefficients(3, 2 if target == "curvature" or degree == 2 else 1)
-        if k <= need:
-            raise HnfUsageError(f"--k {k} is too small: the fit has {need} coefficients, so k must exceed it")
+        _check_fit_k(k, 2 if target == "curvature" or degree == 2 else 1)
     out = output if output is not None else Path(f"{checkpoint.stem}-sweep-{target}-{method}.json")
     png = out.with_suffix(".png")
-    check_output_path(out, force)
-    check_output_path(png, force)
-    if not mesh.exists():
-        raise HnfError(f"mesh {mesh} does not exist")
-    torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, torch_device)
     started = time.perf_counter()
-    truth = _load_truth(ckpt, mesh, eval_points, seed, torch_device, True)
+    ckpt, truth, torch_device = _prepare_mesh_job(checkpoint, mesh, (out, png), force, device, eval_points, seed,
+                                                  True)
     settings = MethodSettings(k=k, sampler=sampler, degree=degree, seed=seed, chunk=chunk)
     criterion = "ang_deg" if target == "normals" else "rre_mean"
     evaluate_one = evaluate_normals if target == "normals" else evaluate_curvature
