@@ -57,6 +57,9 @@ endif
 
 table1: $(T1)/table1.md
 
+# keep trained fields: make would otherwise delete them as intermediate files
+.PRECIOUS: $(T1)/%.ckpt
+
 $(T1)/table1.md: $(SHAPES:%=$(T1)/%.eval.json)
 	$(BIN)/python -m hnf_cli.evaluation.tables table1 $@ $^
 
