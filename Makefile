@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 RUNS   ?= runs
 
-.PHONY: setup demo test lint bench bench-fields table1 clean
+.PHONY: setup demo test lint bench bench-fields bench-operators table1 clean
 
 ## setup: create .venv with the CPU build of torch 2.13.0 and hnf (editable) + test tools
 setup:
@@ -26,11 +26,20 @@ test:
 lint:
 	$(BIN)/ruff check hnf_cli tests benchmarks examples
 
-## bench: speed measurements (results under benchmarks/results/)
+## bench: speed measurements (results under benchmarks/results/); bench-operators needs
+## a bunny checkpoint (make runs/bunny.ckpt) and ../shared/meshes
 bench: bench-fields
 
 bench-fields:
 	$(BIN)/python benchmarks/bench_fields.py
+
+bench-operators: $(RUNS)/bunny.ckpt
+	$(BIN)/python benchmarks/operator_accuracy.py --checkpoint $(RUNS)/bunny.ckpt --mesh $(MESHES)/bunny.obj
+	$(BIN)/python benchmarks/operator_speed.py --checkpoint $(RUNS)/bunny.ckpt --mesh $(MESHES)/bunny.obj
+
+$(RUNS)/bunny.ckpt: $(MESHES)/bunny.obj
+	@mkdir -p $(RUNS)
+	$(BIN)/hnf train $< -o $@ --force
 
 ## table1: the paper's Table 1 on every mesh in $(MESHES) (trains what is missing)
 ##   make table1 MESHES=../shared/meshes ARCH=ngp        light settings (about an hour on 2 CPU cores)
