@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 RUNS   ?= runs
+MESHES ?= ../shared/meshes
 
 .PHONY: setup demo test lint bench bench-fields bench-operators table1 clean
 
@@ -45,7 +46,6 @@ $(RUNS)/bunny.ckpt: $(MESHES)/bunny.obj
 ##   make table1 MESHES=../shared/meshes ARCH=ngp        light settings (about an hour on 2 CPU cores)
 ##   make table1 FULL=1                                  the paper's settings (hours per shape here)
 ##   safe under make -j2; add THREADS=1 so two jobs do not oversubscribe the cores
-MESHES  ?= ../shared/meshes
 ARCH    ?= ngp
 FULL    ?=
 THREADS ?=
