@@ -228,7 +228,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--points", type=int, default=8192)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/operator_accuracy"))
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch intra-op threads (default: torch's). On a CPU shared with other jobs, 1 thread "
+                        "gives far steadier timings: 2 threads competing for 2 busy cores lose 3-6x to descheduling")
     args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     result = run_all(args)
     text = markdown(result)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,7 @@
 """Operator speed: the cost of the polynomial fit, hnf vs the authors' set-up, memory.
 
     python benchmarks/operator_speed.py [--checkpoint runs/bunny.ckpt] [--mesh ../shared/meshes/bunny.obj]
-        [--repeats 5] [--quick] [--parts a,b,c] [--out benchmarks/results/operator_speed]
+        [--repeats 5] [--quick] [--parts a,b,c] [--threads N] [--out benchmarks/results/operator_speed]
 
 (a) Overhead of the fit. For N = 4096 queries, k = 256, sigma = 1e-2 (normalised frame):
     ``polyfit_gradient(field, pts, sampler=s)`` for s in iid / sobol / shared against
@@ -271,7 +271,8 @@ def memory_run(checkpoint: Path | None, n: int, k: int) -> dict:
 
 
 def _carried(part: dict) -> str:
-    return f" (carried over from the run of {part['date']})" if part.get("carried_over") else ""
+    threads = f", {part['threads']} threads" if "threads" in part else ""
+    return f" (carried over from the run of {part['date']}{threads})" if part.get("carried_over") else ""
 
 
 def markdown(result: dict) -> str:
@@ -317,7 +318,8 @@ def markdown(result: dict) -> str:
     if c:
         rows = c["runs"]
         lines += ["", f"(c) Peak RSS of `gradient(field, pts, \"polyfit\", sigma=1e-2, k=256)` in fresh subprocesses"
-                  f"{_carried(c)} (uniform points in [-0.9, 0.9]^3; VmHWM reset after loading the field and points, "
+                  f"{_carried(c)} (torch's default threads; uniform points in [-0.9, 0.9]^3; VmHWM reset after "
+                  "loading the field and points, "
                   "so 'peak during operator' is the operator's own high-water mark, field included). "
                   "Target: < 2 GB at 2^18, not growing with N.", "",
                   "| N | k | RSS before (MB) | peak during operator (MB) | operator adds (MB) "
@@ -340,7 +342,12 @@ def main(argv: list[str] | None = None) -> None:
                         help="parts to run (a,b,c); the others are carried over from an existing <out>.json")
     parser.add_argument("--skip-memory", action="store_true", help="same as leaving c out of --parts")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/operator_speed"))
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch intra-op threads (default: torch's). On a CPU shared with other jobs, 1 thread "
+                        "gives far steadier timings: 2 threads competing for 2 busy cores lose 3-6x to descheduling")
     args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     parts = {p.strip() for p in args.parts.split(",") if p.strip()}
     if args.skip_memory:
         parts.discard("c")
@@ -360,12 +367,13 @@ def main(argv: list[str] | None = None) -> None:
     result: dict = {}
     if "a" in parts:
         print("(a) fit overhead", flush=True)
-        result["fit_overhead"] = {**fit_overhead(field, pts, 256, args.repeats, args.seed), "date": date}
+        result["fit_overhead"] = {**fit_overhead(field, pts, 256, args.repeats, args.seed), "date": date,
+                                  "threads": torch.get_num_threads()}
     if "b" in parts:
         if normals is not None:
             print("(b) hnf vs reference", flush=True)
             result["versus_reference"] = {**versus_reference(field, pts, normals, args.repeats, args.seed),
-                                          "date": date}
+                                          "date": date, "threads": torch.get_num_threads()}
         else:
             print("(b) skipped: needs the bunny checkpoint and mesh", flush=True)
     if "c" in parts:
