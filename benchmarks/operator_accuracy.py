@@ -1,7 +1,7 @@
 """Operator accuracy on a trained field: normals and mean curvature against the mesh.
 
     python benchmarks/operator_accuracy.py [--checkpoint runs/bunny.ckpt] [--mesh ../shared/meshes/bunny.obj]
-        [--points 8192] [--seed 0] [--out benchmarks/results/operator_accuracy]
+        [--points 8192] [--seed 0] [--threads N] [--out benchmarks/results/operator_accuracy]
 
 Ground truth: ``cached_mesh_ground_truth(mesh, n_samples=--points, seed=--seed)``
 (area-weighted vertex normals, cotangent mean curvature, interpolated at area-uniform
@@ -31,8 +31,9 @@ would compute; checked on a subset at start-up).
 
 Every call goes through the library's chunked dispatchers (default memory budget).
 Seconds are wall-clock seconds of each single call (2-core CPU, shared machine: compare
-them as ratios). The runtime at 8192 points is about 5-7 minutes on this machine, so the
-sweeps are the full ones asked for. Writes ``<out>.json`` and ``<out>.md`` and prints the
+them as ratios; with other jobs on the machine use ``--threads 1``, which keeps them
+steady). The runtime at 8192 points is about 6-8 minutes on this machine, so the sweeps
+are the full ones asked for. Writes ``<out>.json`` and ``<out>.md`` and prints the
 Markdown.
 """
 
@@ -202,7 +203,7 @@ def markdown(result: dict) -> str:
                 f" | {rec['seconds']:.1f} |")
 
     lines = [f"Operator accuracy: {meta['checkpoint']} on {meta['points']} surface points of {meta['mesh']} "
-             f"(seed {meta['seed']}), {meta['threads']} threads, torch {meta['torch']} ({meta['date']}); "
+             f"(seed {meta['seed']}), torch threads: {meta['threads']}, torch {meta['torch']} ({meta['date']}); "
              f"total {meta['total_seconds']:.0f} s.", "",
              "Best setting of each sweep (normals by Ang, curvature by RRE). RRE = mean per-point "
              "|k_hat - k| / max(|k|, 1) of the mean curvature in the normalised frame (H_mesh / scale, "

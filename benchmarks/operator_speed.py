@@ -277,7 +277,7 @@ def _carried(part: dict) -> str:
 
 def markdown(result: dict) -> str:
     meta = result["meta"]
-    lines = [f"Operator speed, {meta['threads']} threads, torch {meta['torch']} ({meta['date']}); "
+    lines = [f"Operator speed, torch threads: {meta['threads']}, torch {meta['torch']} ({meta['date']}); "
              f"field: {meta['field']}; this run {meta['total_seconds']:.0f} s (parts {meta['parts']}). "
              "Shared 2-core machine: read the ratios, measured interleaved in one process.", ""]
     a = result.get("fit_overhead")
