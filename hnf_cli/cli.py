@@ -15,6 +15,22 @@ import numpy as np
 import typer
 
 from hnf_cli import __version__
+from hnf_cli.cli_options import (
+    ChunkOpt,
+    DeviceOpt,
+    ForceOpt,
+    HOpt,
+    JsonOpt,
+    KOpt,
+    MemOpt,
+    MethodOpt,
+    NOpt,
+    PointsOpt,
+    QuietOpt,
+    SamplerOpt,
+    SeedOpt,
+    SigmaOpt,
+)
 from hnf_cli.cli_support import (
     emit_report,
     fail,
@@ -60,12 +76,6 @@ def main_options(
 ) -> None:
     """Accurate derivatives (normals, curvature) for hybrid neural fields."""
 
-
-SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for every random choice (weights, samples).")]
-DeviceOpt = Annotated[str, typer.Option("--device", help="cpu, cuda or cuda:N.")]
-ForceOpt = Annotated[bool, typer.Option("--force", "-f", help="Overwrite an existing output file.")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print the report as JSON on stdout.")]
-QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
 
 
 @app.command()
@@ -151,25 +161,6 @@ def train(
               or source.source.get("shape"), **{k: v for k, v in summary.items() if k != "config"},
               "total_seconds": time.perf_counter() - started}
     emit_report(report, as_json=as_json, title="hnf train")
-
-
-MethodOpt = Annotated[str, typer.Option("--method", "-m", help="polyfit (local polynomial fit), ad "
-                                         "(autodiff), fd (central differences), gad (Gaussian-averaged AD), "
-                                         "sfd (stochastic FD).")]
-SigmaOpt = Annotated[float, typer.Option("--sigma", help="Std of the Gaussian samples (polyfit, gad), in the "
-                                         "field's normalised [-1, 1]^3 frame.")]
-HOpt = Annotated[float, typer.Option("--h", help="Finite-difference step (fd, sfd), normalised frame.")]
-KOpt = Annotated[int, typer.Option("--k", help="Samples per query point (polyfit, gad).")]
-SamplerOpt = Annotated[str, typer.Option("--sampler", help="iid (the paper's), sobol (scrambled Sobol), or "
-                                         "shared (one Sobol stencil for all queries).")]
-PointsOpt = Annotated[Optional[str], typer.Option("--points", "-p", help="Query points in the mesh's frame: "
-                                                  "PLY/OBJ vertices, NPY, HDF5, CSV/XYZ text, or - for stdin.")]
-NOpt = Annotated[int, typer.Option("--n", help="Without --points: this many points on the field's zero level "
-                                   "set.")]
-ChunkOpt = Annotated[Optional[int], typer.Option("--chunk", help="Query points per chunk (default: from "
-                                                 "--max-memory).")]
-MemOpt = Annotated[Optional[float], typer.Option("--max-memory", help="Memory budget per chunk in MB "
-                                                 "(default 512).")]
 
 
 def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optional[str], n: int,
