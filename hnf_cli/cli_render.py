@@ -1,0 +1,262 @@
+"""``hnf render``: sphere-traced pictures of a field's surface, one panel per normal operator.
+
+Registered on the app at the end of :mod:`hnf_cli.cli`; this module must not import
+from it (the import would be circular).  The work lives in :mod:`hnf_cli.rendering`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import numpy as np
+import typer
+
+from hnf_cli.cli_options import DeviceOpt, ForceOpt, JsonOpt, KOpt, QuietOpt, SamplerOpt, SeedOpt
+from hnf_cli.cli_support import emit_report, handle_errors, progress_bar, require_positive, resolve_device, stderr
+from hnf_cli.errors import HnfError, HnfUsageError
+
+DEPTH_TOLERANCE = 0.02
+"""Largest depth difference (normalised frame) between the field's and the mesh's hit for
+a pixel to be compared: beyond it they show different parts (silhouettes, missing parts)."""
+
+TRACE_CHUNK = 2**16
+"""Rays traced together by default."""
+
+_LABELS = {"ad": "AD", "fd": "FD", "gad": "GAD", "sfd": "SFD", "sfd256": "SFD256", "polyfit": "polyfit"}
+
+
+def method_title(method: str, settings: Any) -> str:
+    """Panel label of a method with its length parameter, e.g. ``FD (h = 0.0156)``."""
+    from hnf_cli.evaluation.evaluate import PARAMETER
+
+    value = settings.value(method)
+    if PARAMETER[method] is None:
+        return f"{_LABELS[method]} (autodiff)"
+    if PARAMETER[method] == "sigma":
+        return f"{_LABELS[method]} \u03c3={value:.3g} k={settings.k}"
+    return f"{_LABELS[method]} h={value:.3g}"
+
+
+def _check_lengths(sigma: float, gad_sigma: float, h: float, sfd_h: float) -> None:
+    for name, value in (("--sigma", sigma), ("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h)):
+        require_positive(name, value)
+        if value > 1.0:
+            raise HnfUsageError(f"{name} {value} is wider than the field's domain [-1, 1]; lengths are in the "
+                                "normalised frame (try 1e-3 to 3e-2)")
+
+
+def _warn_if_other_mesh(ckpt: Any, mesh: Path) -> None:
+    from hnf_cli.fields.checkpoint import file_sha256
+
+    if ckpt.source.get("kind") == "mesh" and ckpt.source.get("sha256") not in (None, file_sha256(mesh)):
+        stderr.print(f"[yellow]warning:[/] {mesh} is not the mesh this field was trained on "
+                     f"({ckpt.source.get('path')}); the errors compare different shapes",
+                     highlight=False, soft_wrap=True)
+
+
+@handle_errors
+def render(
+    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint written by `hnf train`.")],
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="PNG to write (default "
+                                                   "CKPT-render.png).")] = None,
+    methods: Annotated[str, typer.Option("--methods", help="Comma-separated normal operators, one panel each: "
+                                         "ad, fd, gad, sfd, sfd256, polyfit.")] = "ad,fd,polyfit",
+    shade_mode: Annotated[str, typer.Option("--shade", help="normals (normal map of mesh-frame normals), diffuse "
+                                            "(Lambertian light), specular (mirror reflection of a checkered sky: "
+                                            "shows normal noise most plainly).")] = "specular",
+    azimuth: Annotated[float, typer.Option("--azimuth", help="Camera direction around the up axis, degrees "
+                                           "(up y: 0 looks from +z, 90 from +x).")] = 30.0,
+    elevation: Annotated[float, typer.Option("--elevation", help="Camera height above the horizontal plane, "
+                                             "degrees in [-90, 90].")] = 20.0,
+    distance: Annotated[Optional[float], typer.Option("--distance", help="Camera distance to the surface's "
+                                                      "centre, mesh units (default: fit the surface in view).")]
+    = None,
+    fov: Annotated[float, typer.Option("--fov", help="Vertical field of view, degrees in (0, 180).")] = 40.0,
+    resolution: Annotated[str, typer.Option("--resolution", "-r", help="Panel size in pixels: N or WIDTHxHEIGHT "
+                                            "(8 to 4096).")] = "512",
+    up: Annotated[str, typer.Option("--up", help="Mesh-frame axis pointing up in the picture: x, y or z.")] = "y",
+    reference: Annotated[Optional[Path], typer.Option("--reference", help="Mesh to render as a reference panel "
+                                                      "(ray casting, interpolated vertex normals), adding a "
+                                                      "per-pixel angle-error panel per method.")] = None,
+    error_max: Annotated[float, typer.Option("--error-max", help="Top of the error colour scale, degrees.")]
+    = 10.0,
+    background: Annotated[str, typer.Option("--background", help="transparent, a colour name, #rrggbb or r,g,b.")]
+    = "white",
+    sigma: Annotated[float, typer.Option("--sigma", help="polyfit sigma (std of its Gaussian samples), "
+                                         "normalised frame.")] = 1e-2,
+    gad_sigma: Annotated[float, typer.Option("--gad-sigma", help="GAD sigma, normalised frame.")] = 5e-3,
+    h: Annotated[float, typer.Option("--h", help="FD step, normalised frame.")] = 2 / 128,
+    sfd_h: Annotated[float, typer.Option("--sfd-h", help="SFD / SFD256 step, normalised frame.")] = 2 / 128,
+    k: KOpt = 256,
+    sampler: SamplerOpt = "iid",
+    degree: Annotated[int, typer.Option("--degree", help="Polynomial degree of the fit (1 or 2).")] = 1,
+    chunk: Annotated[Optional[int], typer.Option("--chunk", help="Rays traced together (default 65536) and "
+                                                 "points per operator chunk (default: from a 512 MB budget).")]
+    = None,
+    seed: SeedOpt = 0,
+    device: DeviceOpt = "cpu",
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Sphere-traced pictures of a field's surface shaded with each operator's normals, side by side.
+
+    Example: `hnf render bunny.ckpt --methods ad,fd,polyfit --reference bunny.obj -o bunny.png`.
+    """
+    import torch
+
+    from hnf_cli import rendering as R
+    from hnf_cli.evaluation.evaluate import PARAMETER, MethodSettings, parse_methods, settings_dict
+    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.io.outputs import atomic_output, check_output_path, to_jsonable
+    from hnf_cli.operators.polyfit import n_coefficients
+    from hnf_cli.operators.sampling import check_sampler
+
+    # ---- every check before any work
+    method_list = parse_methods(methods)
+    R.check_shade(shade_mode)
+    width, height = R.parse_resolution(resolution)
+    R.check_fov(fov)
+    R.up_vector(up)
+    bg = R.parse_background(background)
+    _check_lengths(sigma, gad_sigma, h, sfd_h)
+    require_positive("--error-max", error_max)
+    require_positive("--distance", distance, allow_none=True)
+    if not (math.isfinite(elevation) and -90 <= elevation <= 90):
+        raise HnfUsageError(f"--elevation must be between -90 and 90 degrees, got {elevation}")
+    if not math.isfinite(azimuth):
+        raise HnfUsageError(f"--azimuth must be a finite angle, got {azimuth}")
+    check_sampler(sampler)
+    if degree not in (1, 2):
+        raise HnfUsageError(f"--degree must be 1 or 2, got {degree}")
+    if k < 1 or ("polyfit" in method_list and k <= n_coefficients(3, degree)):
+        raise HnfUsageError(f"--k {k} is too small: the fit has {n_coefficients(3, degree)} coefficients, so k "
+                            "must exceed it")
+    if chunk is not None and chunk < 1:
+        raise HnfUsageError(f"--chunk must be positive, got {chunk}")
+    out = output if output is not None else Path(f"{checkpoint.stem}-render.png")
+    if out.suffix.lower() != ".png":
+        raise HnfUsageError(f"cannot write {out}: hnf render writes PNG pictures; name the output *.png")
+    check_output_path(out, force)
+    if reference is not None and not reference.is_file():
+        raise HnfError(f"mesh {reference} does not exist")
+
+    started = time.perf_counter()
+    torch_device = resolve_device(device)
+    ckpt = load_checkpoint(checkpoint, torch_device)
+    if ckpt.config.dim != 3:
+        raise HnfUsageError(f"hnf render needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
+    field = ckpt.field
+    if reference is not None:  # read the mesh before the long work, so a bad file fails at once
+        from hnf_cli.evaluation.ground_truth import load_mesh_arrays
+
+        vertices, faces = load_mesh_arrays(reference)
+        _warn_if_other_mesh(ckpt, reference)
+
+    # ---- camera
+    target, radius, samples = R.fit_view(field, ckpt.center, ckpt.scale, device=torch_device)
+    camera = R.orbit_camera(target, 1.0, azimuth, elevation, up=up, fov_deg=fov, width=width, height=height)
+    dist = distance if distance is not None else R.fit_distance_to_points(samples, camera)
+    camera = R.orbit_camera(target, dist, azimuth, elevation, up=up, fov_deg=fov, width=width, height=height)
+    eye_n = (np.asarray(camera.eye) - np.asarray(ckpt.center)) * ckpt.scale
+    if np.all(np.abs(eye_n) < 1):
+        with torch.no_grad():
+            inside = float(field(torch.tensor(eye_n[None], dtype=torch.float32, device=torch_device))) < 0
+        if inside:
+            raise HnfError(f"the camera (distance {dist:.4g} mesh units) is inside the surface; use a larger "
+                           "--distance")
+
+    # ---- sphere tracing
+    origins, directions = camera.rays()
+    ray_o, ray_d = R.to_field_frame(origins, directions, ckpt.center, ckpt.scale, device=torch_device)
+    t0 = time.perf_counter()
+    with progress_bar("tracing", len(origins), enabled=not quiet) as update:
+        trace = R.sphere_trace(field, ray_o, ray_d, chunk=chunk or TRACE_CHUNK, progress=update)
+    trace_seconds = time.perf_counter() - t0
+    hit = trace.hit.cpu().numpy()
+    if not hit.any():
+        raise HnfError(f"the camera sees no surface: none of the {width}x{height} rays meets the field's zero "
+                       f"level set; check --azimuth, --elevation, --distance and --fov (the surface lies within "
+                       f"{radius:.3g} mesh units of ({', '.join(f'{v:.3g}' for v in target)}))")
+    points = trace.points[trace.hit]
+    view = directions[hit]
+    settings = MethodSettings(polyfit_sigma=sigma, gad_sigma=gad_sigma, fd_h=h, sfd_h=sfd_h, k=k, sampler=sampler,
+                              degree=degree, seed=seed, chunk=chunk)
+
+    # ---- normals and pictures per method
+    rows_report: dict[str, dict[str, Any]] = {}
+    normals_full: dict[str, np.ndarray] = {}
+    shaded: dict[str, Any] = {}
+    for method in method_list:
+        t0 = time.perf_counter()
+        with progress_bar(f"normals {method}", len(points), enabled=not quiet) as update:
+            normals = R.field_normals(field, points, method, settings, progress=update)
+        seconds = time.perf_counter() - t0
+        full = np.full((len(hit), 3), np.nan)
+        full[hit] = normals
+        normals_full[method] = full
+        shaded[method] = R.to_image(R.shade(normals, shade_mode, view=view, camera=camera, up=up), hit, width,
+                                    height, bg)
+        rows_report[method] = {"parameter": PARAMETER[method], "value": settings.value(method), "seconds": seconds}
+
+    # ---- mesh reference and errors
+    ref_report: dict[str, Any] | None = None
+    rows: list[list[R.Panel | None]]
+    if reference is not None:
+        t0 = time.perf_counter()
+        with stderr.status("mesh reference", spinner="dots") if not quiet else _nullcontext():
+            mesh_hits = R.cast_mesh_rays(vertices, faces, origins, directions)
+        if not mesh_hits.hit.any():
+            raise HnfError(f"the camera sees no part of mesh {reference}; is it the mesh this field was trained "
+                           "on, in the same frame?")
+        ref_image = R.to_image(R.shade(mesh_hits.normals[mesh_hits.hit], shade_mode,
+                                       view=directions[mesh_hits.hit], camera=camera, up=up),
+                               mesh_hits.hit, width, height, bg)
+        field_t = trace.t.cpu().double().numpy() / ckpt.scale
+        valid = R.compared_pixels(hit, field_t, mesh_hits, DEPTH_TOLERANCE / ckpt.scale)
+        error_panels: list[R.Panel | None] = []
+        for method in method_list:
+            errors = R.pixel_angle_errors(normals_full[method], mesh_hits.normals, valid)
+            stats = R.error_stats(errors)
+            rows_report[method].update(stats)
+            error_panels.append(R.Panel(title=f"{_LABELS[method]}: {stats['mean_error_deg']:.2f}\u00b0 mean error",
+                                        errors=errors.reshape(height, width), mask=hit.reshape(height, width),
+                                        vmax=error_max))
+        ref_report = {"mesh": str(reference), "backend": mesh_hits.backend, "pixels_hit": int(mesh_hits.hit.sum()),
+                      "pixels_compared": int(valid.sum()), "depth_tolerance_normalised": DEPTH_TOLERANCE,
+                      "seconds": time.perf_counter() - t0}
+        info = (f"{checkpoint.name}\n{width}x{height}, fov {fov:g}\u00b0\nazimuth {azimuth:g}\u00b0\n"
+                f"elevation {elevation:g}\u00b0\nshade: {shade_mode}\n\nerror: angle to the\nmesh's vertex "
+                f"normals\nat {int(valid.sum())} pixels;\ngrey: not compared\n(depths differ)")
+        rows = [[R.Panel(title=f"mesh {reference.name}", image=ref_image),
+                 *[R.Panel(title=method_title(m, settings), image=shaded[m]) for m in method_list]],
+                [R.Panel(text=info), *error_panels]]
+    else:
+        rows = [[R.Panel(title=method_title(m, settings), image=shaded[m]) for m in method_list]]
+
+    with atomic_output(out, force=force) as tmp:
+        R.compose_figure(rows, tmp, background=bg)
+    report: dict[str, Any] = {
+        "output": str(out), "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256,
+        "resolution": f"{width}x{height}", "shade": shade_mode,
+        "camera": {"azimuth_deg": azimuth, "elevation_deg": elevation, "distance": dist,
+                   "distance_from": "--distance" if distance is not None else "fit to the surface", "up": up,
+                   **camera.describe()},
+        "pixels_hit": int(hit.sum()), "trace": {**trace.stats(), "seconds": trace_seconds},
+        "methods": rows_report, "settings": settings_dict(settings), "device": str(torch_device),
+    }
+    if ref_report is not None:
+        report["reference"] = ref_report
+    report["seconds"] = time.perf_counter() - started
+    emit_report(to_jsonable(report), as_json=as_json, title="hnf render")
+
+
+class _nullcontext:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        return None
