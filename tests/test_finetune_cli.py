@@ -24,11 +24,16 @@ def parent(tmp_path_factory):
 
 def test_finetune_writes_child_checkpoint(tmp_path, capsys, parent):
     out = tmp_path / "tuned.ckpt"
-    code, stdout, err = run_cli(["finetune", parent, "-o", out, "--sigmas", "0.01,0.02", *FAST_TUNE, "--json"],
-                                capsys)
+    plot = tmp_path / "curve.png"
+    code, stdout, err = run_cli(["finetune", parent, "-o", out, "--sigmas", "0.01,0.02", *FAST_TUNE, "--json",
+                                 "--plot", plot], capsys)
     assert code == 0, err
     report = json.loads(stdout)
     assert report["criterion"] == "polyfit-agreement" and len(report["members"]) == 2
+    # the accuracy-vs-time curve: M at step 0, then every eval_every steps up to the last
+    assert [c[1] for c in report["members"][0]["curve"]] == [0, 1, 2, 3]
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and report["plot"] == str(plot)
+    assert not (tmp_path / "tuned.ckpt.resume").exists()
     child = load_checkpoint(out)
     assert child.parent["sha256"] == load_checkpoint(parent).sha256
     assert child.training["kind"] == "finetune" and child.training["config"]["steps"] == 3

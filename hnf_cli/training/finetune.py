@@ -25,6 +25,7 @@ import statistics
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,6 +54,7 @@ __all__ = [
     "finetune",
     "finetune_pool",
     "finetuned_checkpoint",
+    "plot_accuracy_vs_time",
     "selection_set",
 ]
 
@@ -86,12 +88,14 @@ class FinetuneConfig:
     (central differences of M, one member per step in ``hs``)."""
     hs: tuple[float, ...] = (2 / 128,)
     """Ensemble of FD steps for ``target = fd`` (the paper: :data:`FD_STEPS`)."""
-    steps: int = 300
+    steps: int = 400
     """Adam steps per member (the paper: 4000 on a GPU)."""
     lr: float = 2e-3
     """Constant Adam learning rate."""
-    lam: float = 1.0
-    """Weight of the gradient-matching term against the consistency term."""
+    lam: float = 0.01
+    """Weight of the gradient-matching term against the consistency term. The paper
+    used 1; on the bunny (lr 2e-3, 250 steps) 1 left the surface shifted by 8e-3
+    (mean |F| on mesh points; 2e-4 before) at 2.6 deg, 0.01 by 6e-4 at 2.4 deg."""
     batch: int = 4096
     """Points per step, drawn with replacement from the pool."""
     pool_size: int = 2**16
@@ -172,9 +176,10 @@ def _lengths(values: Iterable[float] | float, name: str) -> tuple[float, ...]:
         raise HnfUsageError(f"{name} must be numbers, got {values!r}") from None
     if not out:
         raise HnfUsageError(f"{name} needs at least one value")
-    bad = [v for v in out if not (math.isfinite(v) and v > 0)]
+    bad = [v for v in out if not (math.isfinite(v) and 0 < v <= 1)]
     if bad:
-        raise HnfUsageError(f"{name} values must be finite and > 0, got {bad[0]!r}")
+        raise HnfUsageError(f"{name} values must be in (0, 1] (normalised frame: the field's cube is [-1, 1]), "
+                            f"got {bad[0]!r}")
     return out
 
 
@@ -442,6 +447,36 @@ def finetuned_checkpoint(result: FinetuneResult, parent: Checkpoint) -> Checkpoi
                       parent={"sha256": parent.sha256, "parent": parent.parent})
 
 
+def plot_accuracy_vs_time(result: FinetuneResult, path: str | Path, *, force: bool = False) -> Path:
+    """PNG of each member's AD normal error (degrees, on the first ``curve_points``
+    selection points) against its wall time (seconds, targets included), with M's
+    error as a dashed line; written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hnf_cli.io.outputs import atomic_output
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for member in result.members:
+        seconds, _, angle = zip(*member.curve)
+        marker = "*" if member.index == result.best_index else "."
+        ax.plot(seconds, angle, marker=marker, label=f"{member.parameter} = {member.value:.3g}")
+    ax.axhline(result.pre_error, color="k", linestyle="--", label="pre-trained (AD)")
+    ax.set_xlabel("wall time (s, targets included)")
+    ax.set_ylabel(f"AD normal angle error (deg, {result.criterion})")
+    ax.set_title(f"fine-tuning with {result.target} targets")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_output(path, force=force) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
 # ------------------------------------------------------------------------- driver
 
 
@@ -454,7 +489,9 @@ def _tail(values: list[float]) -> float:
 
 def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch.Tensor,
                   selection: SelectionSet, curve_start: float, config: FinetuneConfig,
-                  device: torch.device, progress: ProgressFn | None, status: StatusFn | None
+                  device: torch.device, progress: ProgressFn | None, status: StatusFn | None,
+                  resume: dict[str, Any] | None = None,
+                  save: Callable[[dict[str, Any]], None] | None = None, save_every: int = 0
                   ) -> tuple[MemberSummary, torch.nn.Module | None]:
     clock = time.perf_counter()
     if status is not None:
@@ -471,9 +508,20 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
     totals: list[float] = []
     train_seconds = 0.0
     diverged = False
+    first_step = 1
+    if resume is not None:
+        model.load_state_dict(resume["model"])
+        optimizer.load_state_dict(resume["optimizer"])
+        generator.set_state(resume["generator"])
+        curve = [tuple(c) for c in resume["curve"]]
+        value_terms, gradient_terms, totals = resume["value_terms"], resume["gradient_terms"], resume["totals"]
+        train_seconds, first_step = resume["train_seconds"], resume["step"] + 1
+        if progress is not None:
+            progress(index, resume["step"], value_terms[-1], gradient_terms[-1])
     if status is not None:
-        status(f"member {index + 1}/{len(config.members)}: training {config.steps} steps")
-    for step in range(1, config.steps + 1):
+        status(f"member {index + 1}/{len(config.members)}: training {config.steps} steps"
+               + (f" from step {first_step}" if first_step > 1 else ""))
+    for step in range(first_step, config.steps + 1):
         tick = time.perf_counter()
         idx = torch.randint(len(pool), (config.batch,), generator=generator, device=device)
         total, v_term, g_term = gradient_matching_loss(model, pool[idx], values[idx], grads[idx], config.lam)
@@ -495,6 +543,11 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
             err = ad_normal_error(model, selection, config.curve_points)["ang_deg"]
             model.train()
             curve.append((targets_seconds + train_seconds, step, err))
+        if save is not None and save_every > 0 and step % save_every == 0 and step < config.steps:
+            save({"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                  "generator": generator.get_state(), "curve": [list(c) for c in curve],
+                  "value_terms": value_terms, "gradient_terms": gradient_terms, "totals": totals,
+                  "train_seconds": train_seconds})
     model.eval()
     if diverged:
         metrics: dict[str, Any] = {"ang_deg": math.inf}
@@ -514,8 +567,9 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
 
 
 def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: FinetuneConfig | None = None, *,
-             reference: Any = None, progress: ProgressFn | None = None,
-             status: StatusFn | None = None) -> FinetuneResult:
+             reference: Any = None, pool: torch.Tensor | None = None, progress: ProgressFn | None = None,
+             status: StatusFn | None = None, state_path: str | Path | None = None, save_every: int = 0,
+             settings: dict[str, Any] | None = None) -> FinetuneResult:
     """Fine-tune an ensemble of copies of M and keep the best one.
 
     Parameters
@@ -530,10 +584,18 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         ``.normals`` ``(N, m)``), e.g. from
         :func:`~hnf_cli.evaluation.evaluate.ground_truth_in_field`; selects members by
         their AD normal error against it (``mesh``). Without it: ``polyfit-agreement``.
+    pool
+        Optional ``(P, m)`` training points in the normalised frame (e.g. pixels of an
+        image field, which has no zero level set); default :func:`finetune_pool`.
     progress
         ``progress(member_index, step, value_term, gradient_term)`` after every step.
     status
         ``status(message)`` when a stage starts (for spinners / logs).
+    state_path, save_every, settings
+        Resume support (:mod:`hnf_cli.training.resume`): continue the state saved at
+        ``state_path`` by an interrupted run with the same ``settings`` and config, and
+        save one every ``save_every`` steps of a member (0: never). Finished members are
+        kept in it; the pool, selection set and targets are recomputed from the seed.
 
     Returns
     -------
@@ -554,9 +616,14 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         raise HnfUsageError("fine-tuning needs a checkpoint or a torch module with parameters")
     device = next(field_m.parameters()).device
     frozen = copy.deepcopy(field_m).eval().requires_grad_(False)
-    if status is not None:
-        status(f"sampling {config.pool_size} points on the field's surface")
-    pool = finetune_pool(frozen, config.pool_size, config.seed, device)
+    if pool is None:
+        if status is not None:
+            status(f"sampling {config.pool_size} points on the field's surface")
+        pool = finetune_pool(frozen, config.pool_size, config.seed, device)
+    else:
+        pool = torch.as_tensor(pool, dtype=torch.float32, device=device)
+        if pool.ndim != 2 or pool.shape[1] != _field_dim(frozen) or len(pool) == 0:
+            raise HnfUsageError(f"pool must be a non-empty (P, {_field_dim(frozen)}) array, got {tuple(pool.shape)}")
     if status is not None:
         status("preparing the selection set" + ("" if reference is not None else " (M's polyfit normals)"))
     selection = selection_set(frozen, config, reference, device)
@@ -565,12 +632,35 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
                    else ad_normal_error(frozen, selection, config.curve_points)["ang_deg"])
     setup_seconds = time.perf_counter() - started
 
+    from hnf_cli.training.resume import load_resume_state, save_resume_state
+
     members: list[MemberSummary] = []
     best_field: torch.nn.Module | None = None
     best_index = -1
+    job_settings = {"config": asdict(config), **(settings or {})}
+    saved = load_resume_state(state_path, "finetune", job_settings) if state_path is not None else None
+    if saved is not None:
+        for data in saved["done"]:
+            data = dict(data, curve=[tuple(c) for c in data["curve"]])
+            members.append(MemberSummary(**data))
+        best_index = saved["best_index"]
+        if saved["best_state"] is not None:
+            best_field = copy.deepcopy(frozen)
+            best_field.load_state_dict(saved["best_state"])
+
+    def saver(member_state: dict[str, Any]) -> None:
+        save_resume_state(state_path, "finetune", job_settings, {
+            "done": [m.to_dict(history=True) for m in members], "best_index": best_index,
+            "best_state": None if best_field is None else best_field.state_dict(), "member": member_state})
+
     for index, value in enumerate(config.members):
+        if index < len(members):
+            continue  # finished before the interruption
+        resume = saved["member"] if saved is not None and saved.get("member") and index == len(saved["done"]) \
+            else None
         summary, model = _train_member(frozen, index, value, pool, selection, curve_start, config, device,
-                                       progress, status)
+                                       progress, status, resume=resume,
+                                       save=saver if state_path is not None else None, save_every=save_every)
         members.append(summary)
         if model is not None and (best_index < 0 or summary.error < members[best_index].error):
             best_index, best_field = index, model

@@ -7,6 +7,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -73,6 +74,9 @@ class TrainConfig:
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
                 raise HnfUsageError(f"--{name.replace('_', '-')} must be a positive number, got {value}")
+        if not self.reg_sigma <= 1:
+            raise HnfUsageError(f"--reg-sigma must be at most 1 (normalised frame: the field's cube is [-1, 1]), "
+                                f"got {self.reg_sigma}")
         if self.reg_from_step is not None and not 0 <= self.reg_from_step < self.steps:
             raise HnfUsageError(f"--reg-from-step must be in [0, steps) = [0, {self.steps}), "
                                 f"got {self.reg_from_step}")
@@ -140,7 +144,8 @@ def _tail_mean(values: list[float]) -> float:
 
 
 def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
-              progress: ProgressFn | None = None) -> dict[str, Any]:
+              progress: ProgressFn | None = None, *, state_path: str | Path | None = None,
+              save_every: int = 0, settings: dict[str, Any] | None = None) -> dict[str, Any]:
     """Fit ``field`` to ``pool`` with Adam; return the training summary.
 
     The loss is the SDF MSE, plus ``eikonal`` x :func:`~hnf_cli.training.losses.eikonal_loss`
@@ -150,8 +155,14 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
     step ``s`` (targets computed once, batches then drawn from those target points).
     ``progress(step, total_loss)`` is called after every step. The summary's
     ``final_losses`` holds each term's mean over its last (up to) 10 steps.
+
+    With ``state_path``, a resume state saved there (by an interrupted run with the same
+    ``settings``) is continued, and a new one is written every ``save_every`` steps
+    (0: never); see :mod:`hnf_cli.training.resume`. The caller deletes it once the
+    result is saved.
     """
     from hnf_cli.training.losses import eikonal_loss, fd_eikonal_loss, gradient_matching_loss, sdf_mse
+    from hnf_cli.training.resume import load_resume_state, save_resume_state
 
     config = config.validated()
     device = next(field.parameters()).device
@@ -167,8 +178,22 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
     losses: list[float] = []
     terms: dict[str, list[float]] = {}
     reg: _RegTargets | None = None
-    start = time.perf_counter()
-    for step in range(config.steps):
+    first_step, elapsed = 0, 0.0
+    job_settings = {"config": asdict(config), **(settings or {})}
+    saved = load_resume_state(state_path, "train", job_settings) if state_path is not None else None
+    if saved is not None:
+        field.load_state_dict(saved["field"])
+        optimizer.load_state_dict(saved["optimizer"])
+        scheduler.load_state_dict(saved["scheduler"])
+        generator.set_state(saved["generator"])
+        losses, terms, first_step, elapsed = saved["losses"], saved["terms"], saved["step"], saved["seconds"]
+        if saved.get("reg") is not None:
+            reg = _RegTargets(**{k: v.to(device) if isinstance(v, torch.Tensor) else v
+                                 for k, v in saved["reg"].items()})
+        if progress is not None:
+            progress(first_step, losses[-1] if losses else math.nan)
+    start = time.perf_counter() - elapsed
+    for step in range(first_step, config.steps):
         if config.reg_from_step is not None and step == config.reg_from_step:
             reg = _regularisation_targets(field, pool, config)
         parts: dict[str, torch.Tensor] = {}
@@ -200,6 +225,13 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
             raise HnfUsageError(f"training diverged at step {step} (loss {value}); lower --lr")
         if progress is not None:
             progress(step + 1, value)
+        if state_path is not None and save_every > 0 and (step + 1) % save_every == 0 and step + 1 < config.steps:
+            save_resume_state(state_path, "train", job_settings, {
+                "step": step + 1, "seconds": time.perf_counter() - start, "field": field.state_dict(),
+                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                "generator": generator.get_state(), "losses": losses, "terms": terms,
+                "reg": None if reg is None else {"points": reg.points.cpu(), "values": reg.values.cpu(),
+                                                 "gradients": reg.gradients.cpu(), "seconds": reg.seconds}})
     seconds = time.perf_counter() - start
     field.eval()
     summary: dict[str, Any] = {
