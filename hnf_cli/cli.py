@@ -27,11 +27,15 @@ from hnf_cli.cli_options import (
     NOpt,
     PointsOpt,
     QuietOpt,
+    ResumeOpt,
     SamplerOpt,
+    SaveEveryOpt,
     SeedOpt,
     SigmaOpt,
 )
 from hnf_cli.cli_support import (
+    check_memory,
+    check_seed,
     emit_report,
     fail,
     handle_errors,
@@ -111,6 +115,8 @@ def train(
                                               "--reg-from-step.")] = 1.0,
     reg_sigma: Annotated[float, typer.Option("--reg-sigma", help="sigma of the polynomial-fit targets after "
                                              "--reg-from-step.")] = 1e-2,
+    resume: ResumeOpt = False,
+    save_every: SaveEveryOpt = 200,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
     force: ForceOpt = False,
@@ -130,6 +136,7 @@ def train(
     from hnf_cli.training.data import analytic_normal_error, prepare_source
     from hnf_cli.training.train import TrainConfig, train_sdf
 
+    check_seed(seed)
     check_output_path(output, force)
     config = TrainConfig(steps=steps, batch=batch, lr=lr, lr_final=lr_final, pool_size=pool_size, seed=seed,
                          eikonal=eikonal, fd_eikonal=fd_eikonal, fd_h=fd_h, reg_from_step=reg_from_step,
@@ -137,6 +144,7 @@ def train(
     overrides = {} if log2_table_size is None else {"log2_table_size": log2_table_size}
     field_config = FieldConfig.preset(arch.value, dim=dim, **overrides)
     torch_device = resolve_device(device)
+    state = _resume_state_path(output, resume, save_every, quiet)
     started = time.perf_counter()
     with stderr.status("computing the signed-distance training pool", spinner="dots") if not quiet \
             else _nullcontext():
@@ -145,10 +153,13 @@ def train(
     pool_seconds = time.perf_counter() - started
     torch.manual_seed(seed)
     field = HybridField(field_config).to(torch_device)
+    settings = {"field": field_config.to_dict(), "source": repr(sorted(source.source.items())),
+                "device": str(torch_device)}
     with progress_bar("training", config.steps, enabled=not quiet, extra="loss {task.fields[loss]:.3e}") as update:
         summary = train_sdf(field, source.pool, config,
                             progress=lambda step, loss: update(step, loss=loss) if step % 10 == 0
-                            or step == config.steps else None)
+                            or step == config.steps else None,
+                            state_path=state, save_every=save_every, settings=settings)
     summary["pool_seconds"] = pool_seconds
     summary["sdf_mae_holdout_source_units"] = summary["sdf_mae_holdout"] / source.scale
     summary["device"] = str(torch_device)
@@ -157,10 +168,35 @@ def train(
     checkpoint = Checkpoint(field=field, center=source.center, scale=source.scale,
                             source=source.source, training=summary)
     sha = save_checkpoint(checkpoint, output, force=force)
+    _finish_resume_state(state)
     report = {"output": str(output), "sha256": sha, "arch": arch.value, "source": source.source.get("path")
               or source.source.get("shape"), **{k: v for k, v in summary.items() if k != "config"},
               "total_seconds": time.perf_counter() - started}
     emit_report(report, as_json=as_json, title="hnf train")
+
+
+def _resume_state_path(output: Path, resume: bool, save_every: int, quiet: bool) -> Optional[Path]:
+    """OUTPUT.resume when the job saves or resumes states, else None."""
+    from hnf_cli.training.resume import resume_path
+
+    if save_every < 0:
+        raise HnfUsageError(f"--save-every must be >= 0, got {save_every}")
+    path = resume_path(output)
+    if resume and not path.exists():
+        raise HnfError(f"--resume: no resume state {path} (the run finished, or never saved one); "
+                       "run without --resume")
+    if not resume and path.exists():
+        path.unlink()  # a stale state of an earlier run must not be resumed by accident later
+    if resume and not quiet:
+        stderr.print(f"[dim]resuming from {path}[/]", highlight=False)
+    return path if (resume or save_every > 0) else None
+
+
+def _finish_resume_state(path: Optional[Path]) -> None:
+    from hnf_cli.training.resume import remove_resume_state
+
+    if path is not None:
+        remove_resume_state(path)
 
 
 def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optional[str], n: int,
@@ -181,8 +217,14 @@ def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optio
 
     opts = OperatorOptions(**opts_kwargs)
     check_options(opts, quantity=quantity)
-    if mesh is not None and not mesh.exists():
-        raise HnfError(f"mesh {mesh} does not exist")
+    check_seed(opts.seed)
+    if points is None:
+        if n <= 0:
+            raise HnfUsageError(f"--n must be a positive number of points, got {n}")
+        check_memory(f"--n {n}", n * (_BYTES_PER_CURVATURE_POINT if quantity else _BYTES_PER_NORMALS_POINT),
+                     "use fewer points, or run several jobs with different --seed")
+    if mesh is not None:
+        _check_reference_mesh(mesh)
     out = output if output is not None else f"{checkpoint.stem}-{kind}.h5"
     to_stdout = out == "-"
     report_path = None if to_stdout else Path(out).with_suffix(".report.json")
@@ -234,6 +276,23 @@ def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optio
         stderr.print(_json.dumps(report, default=str) if as_json else report, highlight=False)
     else:
         emit_report(report, as_json=as_json, title=f"hnf {kind}")
+
+
+_BYTES_PER_NORMALS_POINT = 256
+"""Rough memory of one query point in `normals` (float32 work arrays, float64 outputs, a copy to write)."""
+_BYTES_PER_CURVATURE_POINT = 512
+_BYTES_PER_TRUTH_POINT = 512
+"""Rough memory of one ground-truth point (surface sample, normals, curvature, each operator's output)."""
+_BYTES_PER_VOXEL = 40
+"""Marching cubes: grid coordinates (float32 x 3, built by meshgrid and stack) and the values."""
+
+
+def _check_reference_mesh(mesh: Path) -> None:
+    """Refuse a reference mesh that cannot give ground truth: missing, empty, unreadable, not a
+    closed (watertight) triangle mesh, or degenerate: the same checks as `hnf train`."""
+    from hnf_cli.geometry.mesh import load_mesh
+
+    load_mesh(mesh)
 
 
 def _mesh_accuracy(ckpt, mesh: Path, source_points, datasets: dict, quantity: Optional[str]) -> dict:
@@ -359,9 +418,10 @@ def finetune(
     target: Annotated[str, typer.Option("--target", help="polyfit or fd targets.")] = "polyfit",
     hs: Annotated[Optional[str], typer.Option("--hs", help="FD target steps, comma-separated (the paper: "
                                               "2/2^i, 5 <= i <= 9).")] = None,
-    steps: Annotated[int, typer.Option("--steps", help="Adam steps per member (the paper: 4000).")] = 300,
+    steps: Annotated[int, typer.Option("--steps", help="Adam steps per member (the paper: 4000).")] = 400,
     lr: Annotated[float, typer.Option("--lr", help="Constant Adam learning rate.")] = 2e-3,
-    lam: Annotated[float, typer.Option("--lambda", help="Weight of the gradient-matching term.")] = 1.0,
+    lam: Annotated[float, typer.Option("--lambda", help="Weight of the gradient-matching term (the paper: 1; "
+                                       "0.01 measured better here, see README).")] = 0.01,
     batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 4096,
     pool_size: Annotated[int, typer.Option("--pool-size", help="Points whose targets are computed once.")]
     = 2**16,
@@ -371,6 +431,10 @@ def finetune(
                                                  "against this mesh (else by agreement with M's "
                                                  "polynomial-fit normals).")] = None,
     eval_points: Annotated[int, typer.Option("--eval-points", help="Ground-truth points for --mesh.")] = 8192,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="Write a PNG of each member's AD normal error "
+                                                 "against wall time.")] = None,
+    resume: ResumeOpt = False,
+    save_every: SaveEveryOpt = 100,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
     force: ForceOpt = False,
@@ -400,11 +464,18 @@ def finetune(
         raise HnfUsageError("give --sigma or --sigmas, not both")
     member_sigmas = floats(sigmas, "--sigmas") if sigmas else ((sigma,) if sigma is not None else (1e-2,))
     member_hs = floats(hs, "--hs") if hs else (2 / 128,)
+    started = time.perf_counter()
+    check_seed(seed)
     config = FinetuneConfig(sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr, lam=lam,
                             batch=batch, pool_size=pool_size, k=k, sampler=sampler, seed=seed).validated()
     check_output_path(output, force)
+    if plot is not None:
+        check_output_path(plot, force)
     torch_device = resolve_device(device)
     parent = load_checkpoint(checkpoint, torch_device)
+    state = _resume_state_path(output, resume, save_every, quiet)
+    settings = {"parent_sha256": parent.sha256, "mesh": None if mesh is None else str(mesh),
+                "eval_points": eval_points, "device": str(torch_device)}
     reference = _load_truth(parent, mesh, eval_points, seed, torch_device, quiet) if mesh is not None else None
     members = len(config.members)
     with progress_bar("fine-tuning", members * config.steps, enabled=not quiet,
@@ -414,15 +485,24 @@ def finetune(
                 update(member * config.steps + step, loss=value_term + config.lam * gradient_term)
 
         result = run_finetune(parent, config, reference=reference, progress=progress,
-                              status=None if quiet else (lambda msg: stderr.print(f"[dim]{msg}[/]")))
+                              status=None if quiet else (lambda msg: stderr.print(f"[dim]{msg}[/]")),
+                              state_path=state, save_every=save_every, settings=settings)
     sha = save_checkpoint(finetuned_checkpoint(result, parent), output, force=force)
+    _finish_resume_state(state)
     summary = result.to_dict()
     report = {"output": str(output), "sha256": sha, "parent": str(checkpoint), "parent_sha256": parent.sha256,
               "target": result.target, "chosen": {result.parameter: result.value}, "criterion": result.criterion,
               "ad_angle_before_deg": result.pre_error, "ad_angle_after_deg": result.error,
               "improved": result.improved, "seconds": result.seconds,
-              "members": [{m["parameter"]: m["value"], "ad_angle_deg": m["error"], "seconds": m["seconds"]}
+              "total_seconds": time.perf_counter() - started,
+              "members": [{m["parameter"]: m["value"], "ad_angle_deg": m["error"], "seconds": m["seconds"],
+                           "seconds_per_step": m["seconds_per_step"], "curve": m["curve"]}
                           for m in summary["members"]]}
+    if plot is not None:
+        from hnf_cli.training.finetune import plot_accuracy_vs_time
+
+        plot_accuracy_vs_time(result, plot, force=force)
+        report["plot"] = str(plot)
     if not result.improved:
         stderr.print("[yellow]warning:[/] the fine-tuned field's autodiff normals are not better than the "
                      "input's; try more --steps or a lower --lr", highlight=False, soft_wrap=True)
@@ -436,6 +516,8 @@ def _load_truth(ckpt, mesh: Path, n_points: int, seed: int, device, quiet: bool)
 
     if n_points < 1:
         raise HnfUsageError(f"--eval-points must be positive, got {n_points}")
+    check_memory(f"--eval-points {n_points}", n_points * _BYTES_PER_TRUTH_POINT, "use fewer --eval-points")
+    _check_reference_mesh(mesh)
     _warn_if_other_mesh(ckpt, mesh)
     with stderr.status("mesh ground truth", spinner="dots") if not quiet else _nullcontext():
         truth = cached_mesh_ground_truth(mesh, n_samples=n_points, seed=seed)
@@ -460,7 +542,7 @@ def _prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], f
     for path in outputs:
         check_output_path(path, force)
     if not mesh.exists():
-        raise HnfError(f"mesh {mesh} does not exist")
+        raise HnfError(f"mesh {mesh} does not exist; check the path")
     torch_device = resolve_device(device)
     ckpt = load_checkpoint(checkpoint, torch_device)
     return ckpt, _load_truth(ckpt, mesh, eval_points, seed, torch_device, quiet), torch_device
@@ -525,13 +607,20 @@ def evaluate(
 
     method_list = parse_methods(methods)
     curv_list = parse_methods(curvature_methods, CURVATURE_METHODS) if curvature_methods.strip() else []
+    from hnf_cli.evaluation.sweep import SIGMA_GRID
+    from hnf_cli.query import check_length
+
     for name, value in (("--sigma", sigma), ("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h),
-                        ("--curvature-sigma", curvature_sigma), ("--curvature-h", curvature_h),
-                        ("--fscore-tau", fscore_tau)):
-        require_positive(name, value)
-    check_options(OperatorOptions(k=k, sampler=sampler, degree=degree, chunk=chunk))
+                        ("--curvature-sigma", curvature_sigma), ("--curvature-h", curvature_h)):
+        check_length(name, value, upper=max(SIGMA_GRID))  # whatever `sweep-sigma` may choose
+    require_positive("--fscore-tau", fscore_tau)
+    check_options(OperatorOptions(k=k, sampler=sampler, degree=degree, chunk=chunk, seed=seed))
+    check_seed(seed)
     if mc_resolution < 8:
         raise HnfUsageError(f"--mc-resolution must be at least 8, got {mc_resolution}")
+    if surface:
+        check_memory(f"--mc-resolution {mc_resolution}", mc_resolution**3 * _BYTES_PER_VOXEL,
+                     "use a lower --mc-resolution (256 is the default) or --no-surface")
     if "polyfit" in method_list or "polyfit" in curv_list or "gad" in method_list:
         _check_fit_k(k, 2 if "polyfit" in curv_list or degree == 2 else 1)
     out = output if output is not None else Path(f"{checkpoint.stem}-eval.json")
@@ -640,6 +729,7 @@ def sweep_sigma(
     )
     from hnf_cli.evaluation.sweep import H_GRID, SIGMA_GRID, plot_sweep, telescopic_search
     from hnf_cli.io.outputs import atomic_output, write_json_report
+    from hnf_cli.query import OperatorOptions, check_options
 
     if target not in ("normals", "curvature"):
         raise HnfUsageError(f"unknown --target {target!r}; choose normals or curvature")
@@ -648,6 +738,8 @@ def sweep_sigma(
         raise HnfUsageError(f"--method {method!r} cannot be swept for {target}; choose one of {', '.join(allowed)}")
     if fine < 0:
         raise HnfUsageError(f"--fine must be >= 0, got {fine}")
+    check_options(OperatorOptions(k=k, sampler=sampler, degree=degree, chunk=chunk, seed=seed))
+    check_seed(seed)
     if method in ("polyfit", "gad"):
         _check_fit_k(k, 2 if target == "curvature" or degree == 2 else 1)
     out = output if output is not None else Path(f"{checkpoint.stem}-sweep-{target}-{method}.json")
@@ -706,16 +798,29 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:  # typer releases before 0.24 depend on click itself
         from click.exceptions import ClickException  # type: ignore[no-redef]
 
+    from hnf_cli.cli_support import INTERRUPTED_MESSAGE, TERMINATED_MESSAGE, Terminated, sigterm_as_exception
+
     command = get_command(app)
     try:
-        result = command.main(args=argv if argv is not None else sys.argv[1:], prog_name="hnf",
-                              standalone_mode=False)
+        with sigterm_as_exception():  # SIGTERM cleans up like Ctrl-C (exit 143), not a hard kill
+            result = command.main(args=argv if argv is not None else sys.argv[1:], prog_name="hnf",
+                                  standalone_mode=False)
     except ClickException as exc:
         hint = f" (see `{exc.ctx.command_path} --help`)" if getattr(exc, "ctx", None) is not None else ""
         fail(f"{exc.format_message()}{hint}", exc.exit_code)
-    except Abort:
-        fail("aborted", 130)
+    except Abort as exc:  # click turns an interrupt outside a command (while parsing) into Abort
+        terminated = isinstance(exc.__cause__, Terminated)
+        fail(TERMINATED_MESSAGE if terminated else INTERRUPTED_MESSAGE, 143 if terminated else 130)
+    except Terminated:
+        fail(TERMINATED_MESSAGE, 143)
+    except KeyboardInterrupt:
+        fail(INTERRUPTED_MESSAGE, 130)
     return result if isinstance(result, int) else 0
+
+
+from hnf_cli.cli_render import render  # noqa: E402
+
+app.command("render")(render)
 
 
 if __name__ == "__main__":

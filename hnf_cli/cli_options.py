@@ -28,3 +28,6 @@ ChunkOpt = Annotated[Optional[int], typer.Option("--chunk", help="Query points p
                                                  "--max-memory).")]
 MemOpt = Annotated[Optional[float], typer.Option("--max-memory", help="Memory budget per chunk in MB "
                                                  "(default 512).")]
+ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its periodic "
+                                          "state OUTPUT.resume (same options and seed: same result).")]
+SaveEveryOpt = Annotated[int, typer.Option("--save-every", help="Steps between resume states (0: none).")]

@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import wraps
@@ -20,9 +22,54 @@ stderr = Console(stderr=True)
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+MAX_SEED = 2**63 - 1
+"""Largest accepted ``--seed`` (torch, numpy and HDF5 attributes all hold 63-bit integers)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM turned into an exception, so cleanup (temporary outputs) runs as for Ctrl-C.
+
+    A :class:`KeyboardInterrupt` subclass: ``except Exception`` in library code does not
+    swallow it, while ``except BaseException`` cleanup (:func:`~hnf_cli.io.outputs.atomic_output`)
+    still runs.
+    """
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
+@contextmanager
+def sigterm_as_exception() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`Terminated` (in the main thread only).
+
+    Python's default SIGTERM kills the process at once, leaving temporary files behind;
+    the previous handler is restored on exit (the CLI can run in-process, as in tests).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+INTERRUPTED_MESSAGE = "interrupted (Ctrl-C / SIGINT); no partial output was written, earlier files are intact"
+TERMINATED_MESSAGE = "terminated (SIGTERM); no partial output was written, earlier files are intact"
+
+
 def fail(message: str, code: int) -> None:
-    """Print one ``error:`` line on stderr and exit with ``code``."""
-    stderr.print(f"[bold red]error:[/] {message}", markup=True, highlight=False, soft_wrap=True)
+    """Print one ``error:`` line on stderr and exit with ``code``.
+
+    The message is printed verbatim (escaped): a path holding ``[...]`` must neither
+    vanish as console markup nor crash the error report.
+    """
+    from rich.markup import escape
+
+    one_line = " ".join(part.strip() for part in str(message).strip().splitlines() if part.strip())
+    stderr.print(f"[bold red]error:[/] {escape(one_line)}", markup=True, highlight=False, soft_wrap=True)
     raise SystemExit(code)
 
 
@@ -39,10 +86,13 @@ def handle_errors(fn: F) -> F:
             return fn(*args, **kwargs)
         except HnfError as exc:
             fail(str(exc), exc.exit_code)
+        except Terminated:
+            fail(TERMINATED_MESSAGE, 143)
         except KeyboardInterrupt:
-            fail("interrupted; no partial output was written", 130)
+            fail(INTERRUPTED_MESSAGE, 130)
         except MemoryError:
-            fail("out of memory; lower --chunk or --batch", 1)
+            fail("out of memory; use fewer points or a smaller job (--chunk, --max-memory, --batch, --n, "
+                 "--eval-points, --mc-resolution)", 1)
         except SystemExit:
             raise
         except Exception as exc:  # noqa: BLE001 - the CLI must never print a traceback
@@ -81,6 +131,32 @@ def require_positive(name: str, value: float | int | None, *, allow_none: bool =
         return
     if value is None or not (value > 0 and math.isfinite(value)):
         raise HnfUsageError(f"{name} must be a positive number, got {value}")
+
+
+def check_seed(seed: int) -> int:
+    """Refuse a seed that torch, numpy or an HDF5 attribute cannot hold (usage error)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise HnfUsageError(f"--seed must be an integer from 0 to 2^63-1, got {seed}")
+    return seed
+
+
+def physical_memory_bytes() -> int | None:
+    """Total RAM of this machine, or None where the OS does not say."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def check_memory(what: str, need_bytes: float, fix: str) -> None:
+    """Refuse, before any work, a job whose arrays alone would not fit in this machine's RAM.
+
+    ``what`` names the option (``"--n 10000000000"``), ``fix`` says what to do instead.
+    """
+    total = physical_memory_bytes()
+    if total is not None and need_bytes > total:
+        raise HnfUsageError(f"{what} needs about {need_bytes / 2**30:,.0f} GiB of memory, more than this "
+                            f"machine's {total / 2**30:,.0f} GiB; {fix}")
 
 
 @contextmanager

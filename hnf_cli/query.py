@@ -25,8 +25,13 @@ from hnf_cli.fields.level_set import sample_zero_level_set
 from hnf_cli.io.points import check_in_domain, read_points
 from hnf_cli.operators import CURVATURE_METHODS, CURVATURE_QUANTITIES, GRADIENT_METHODS, curvature, gradient
 from hnf_cli.operators.engine import run_chunked
+from hnf_cli.operators.sampling import check_sampler
 
 Progress = Callable[[int], object]
+
+MIN_LENGTH = 1e-6
+"""Smallest accepted sigma / h (normalised frame): below it the field's float32 coordinates
+no longer resolve the samples (measured: FD and the fit return zero gradients at 1e-8)."""
 
 # Power of the normalisation scale that converts each quantity to the source frame.
 QUANTITY_SCALE_POWER = {"mean": 1, "gaussian": 2, "laplacian": 1, "principal": 1, "hessian": 1}
@@ -86,21 +91,34 @@ def check_options(opts: OperatorOptions, *, quantity: str | None = None) -> None
         raise HnfUsageError(f"unknown method {opts.method!r}; choose one of {', '.join(sorted(methods))}")
     if quantity is not None and quantity not in CURVATURE_QUANTITIES:
         raise HnfUsageError(f"unknown quantity {quantity!r}; choose one of {', '.join(CURVATURE_QUANTITIES)}")
-    for name in ("sigma", "h"):
-        value = getattr(opts, name)
-        if not (value > 0 and math.isfinite(value)):
-            raise HnfUsageError(f"--{name} must be a positive number, got {value}")
-    if opts.sigma > 1.0:
-        raise HnfUsageError(f"--sigma {opts.sigma} is wider than the field's domain [-1, 1]; "
-                            "sigma is in the normalised frame (try 1e-3 to 3e-2)")
-    if opts.h > 1.0:
-        raise HnfUsageError(f"--h {opts.h} is wider than the field's domain [-1, 1]; h is in the normalised frame")
+    check_length("--sigma", opts.sigma)
+    check_length("--h", opts.h)
+    check_sampler(opts.sampler)  # also when the method ignores it: a typo must not pass silently
     if opts.degree not in (1, 2):
         raise HnfUsageError(f"--degree must be 1 or 2, got {opts.degree}")
     if opts.samples < 1:
         raise HnfUsageError(f"--samples must be positive, got {opts.samples}")
     if opts.chunk is not None and opts.chunk < 1:
         raise HnfUsageError(f"--chunk must be positive, got {opts.chunk}")
+    if opts.max_memory_mb is not None and not (opts.max_memory_mb > 0 and math.isfinite(opts.max_memory_mb)):
+        raise HnfUsageError(f"--max-memory must be a positive number of MB, got {opts.max_memory_mb}")
+
+
+def check_length(name: str, value: float, upper: float = 1.0) -> float:
+    """A sigma or h in the normalised frame: finite, in [MIN_LENGTH, upper] (usage error otherwise).
+
+    ``upper`` is 1 (the domain's half-width) for `normals` and `curvature`; `evaluate` allows
+    the largest value `sweep-sigma` can choose, so a sweep's result always feeds it.
+    """
+    if not (value > 0 and math.isfinite(value)):
+        raise HnfUsageError(f"{name} must be a positive number, got {value}")
+    if value > upper:
+        raise HnfUsageError(f"{name} {value} is wider than {upper:g} (the field's domain is [-1, 1]); it is a "
+                            "length in the normalised frame (try 1e-3 to 3e-2)")
+    if value < MIN_LENGTH:
+        raise HnfUsageError(f"{name} {value} is below {MIN_LENGTH:g}, where the field's float32 coordinates no "
+                            "longer resolve the samples; use at least 1e-5 (typically 1e-3 to 3e-2)")
+    return value
 
 
 def field_values(field: torch.nn.Module, points: torch.Tensor, chunk: int = 2**16) -> torch.Tensor:
@@ -159,12 +177,25 @@ def analytic_accuracy(checkpoint: Checkpoint, points: torch.Tensor, results: dic
         return None
     shape = make_shape(checkpoint.source["shape"], **checkpoint.source.get("params", {}))
     x = points.detach().double().cpu()
-    accuracy: dict[str, Any] = {"reference": f"exact {shape.name}",
-                                "normals": normal_metrics(results["normals"].detach().double().cpu().numpy(),
-                                                          shape.normals(x).numpy())}
+    with np.errstate(all="ignore"):
+        exact = shape.normals(x).numpy()
+    # the exact normal is undefined where the SDF has no gradient (a sphere's centre, a torus's
+    # core circle); such query points are legitimate but have no reference to compare with
+    defined = np.isfinite(exact).all(axis=1) & (np.linalg.norm(exact, axis=1) > 0.5)
+    accuracy: dict[str, Any] = {"reference": f"exact {shape.name}"}
+    if not defined.all():
+        accuracy["points_without_exact_normal"] = int((~defined).sum())
+    if not defined.any():
+        return accuracy
+    accuracy["normals"] = normal_metrics(results["normals"].detach().double().cpu().numpy()[defined],
+                                         exact[defined])
     if quantity == "mean" and x.shape[1] == 3:
-        accuracy["mean_curvature"] = curvature_metrics(results["mean"].detach().double().cpu().numpy(),
-                                                       shape.mean_curvature(x).numpy())
+        with np.errstate(all="ignore"):
+            exact_h = shape.mean_curvature(x).numpy()
+        ok = defined & np.isfinite(exact_h)
+        if ok.any():
+            accuracy["mean_curvature"] = curvature_metrics(results["mean"].detach().double().cpu().numpy()[ok],
+                                                           exact_h[ok])
     return accuracy
 
 

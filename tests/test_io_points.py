@@ -145,13 +145,16 @@ def test_stdin_terminal(monkeypatch):
 
 
 def test_missing_file(tmp_path):
-    with pytest.raises(HnfUsageError, match="does not exist"):
+    # a missing input file is a runtime failure (exit 1), like a missing checkpoint or mesh
+    with pytest.raises(HnfError, match="does not exist") as info:
         read_points(tmp_path / "nope.npy")
+    assert not isinstance(info.value, HnfUsageError)
 
 
 def test_folder(tmp_path):
-    with pytest.raises(HnfUsageError, match="folder"):
+    with pytest.raises(HnfError, match="folder") as info:
         read_points(tmp_path)
+    assert not isinstance(info.value, HnfUsageError)
 
 
 def test_unknown_extension_lists_supported(tmp_path):

@@ -138,3 +138,89 @@ def test_gradcheck_polyfit_wrt_field_parameters():
         )
 
     assert torch.autograd.gradcheck(grad_iid_chunked, (theta,))
+
+
+# --------------------------------------------------------------------------------------------
+# The paths the CLI takes: the linear fit (the default for normals), the dispatchers, chunking.
+
+
+@SETTINGS
+@given(
+    m=st.sampled_from([2, 3]),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.floats(0.01, 10.0),
+    sigma=st.floats(1e-3, 0.3),
+    sampler=st.sampled_from(ops.SAMPLERS),
+)
+def test_any_affine_function_is_fitted_exactly_by_the_linear_fit(m, seed, scale, sigma, sampler):
+    gen = torch.Generator().manual_seed(seed)
+    b = scale * torch.randn(m, generator=gen, dtype=F64)
+    c = float(torch.randn((), generator=gen, dtype=F64))
+    q = torch.rand(5, m, generator=gen, dtype=F64) * 2 - 1
+    g = ops.polyfit_gradient(lambda x: c + x @ b, q, sigma=sigma, k=24, sampler=sampler, seed=seed, degree=1)
+    torch.testing.assert_close(g, b.expand_as(g), atol=1e-9 * (1 + scale), rtol=1e-9)
+
+
+@SETTINGS
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    sigma=st.floats(1e-3, 0.3),
+    sampler=st.sampled_from(ops.SAMPLERS),
+)
+def test_dispatchers_fit_any_quadratic_exactly(seed, sigma, sampler):
+    """`gradient(..., "polyfit", degree=2)` and `curvature(..., "mean" / "hessian")`, the calls
+    behind `hnf normals --degree 2` and `hnf curvature`, are exact on a quadratic."""
+    f, b, a = quadratic_from_seed(3, seed, 1.0)
+    q = torch.rand(6, 3, generator=torch.Generator().manual_seed(seed + 2), dtype=F64) * 2 - 1
+    exact_g, exact_h = b + 2 * q @ a, (2 * a).expand(6, 3, 3)
+    g = ops.gradient(f, q, "polyfit", sigma=sigma, k=32, sampler=sampler, seed=seed, degree=2)
+    torch.testing.assert_close(g, exact_g, atol=1e-9, rtol=1e-9)
+    hess, g2 = ops.curvature(f, q, "hessian", "polyfit", sigma=sigma, k=32, sampler=sampler, seed=seed)
+    torch.testing.assert_close(hess, exact_h, atol=1e-7 / sigma, rtol=1e-7)
+    torch.testing.assert_close(g2, exact_g, atol=1e-9, rtol=1e-9)
+    mean, _ = ops.curvature(f, q, "mean", "polyfit", sigma=sigma, k=32, sampler=sampler, seed=seed)
+    torch.testing.assert_close(mean, ops.mean_curvature(exact_g, exact_h), atol=1e-6 / sigma, rtol=1e-6)
+
+
+@SETTINGS
+@given(m=st.sampled_from([2, 3]), seed=st.integers(0, 2**31 - 1), sigma=st.floats(1e-3, 0.2))
+def test_rotation_rotates_the_linear_fit_gradient(m, seed, sigma):
+    """The default normals operator (linear fit): with the stencil rotated with the points and
+    the field, the gradient rotates exactly, for any field."""
+    rot = rotation(m, seed)
+    stencil = sampling.shared_stencil(24, m, seed=seed)
+    q = torch.rand(5, m, generator=torch.Generator().manual_seed(seed), dtype=F64) * 2 - 1
+    g = ops.polyfit_gradient(wiggly, q, sigma=sigma, stencil=stencil, degree=1)
+    g_r = ops.polyfit_gradient(lambda x: wiggly(x @ rot), q @ rot.T, sigma=sigma, stencil=stencil @ rot.T, degree=1)
+    torch.testing.assert_close(g_r, g @ rot.T, atol=1e-8, rtol=1e-8)
+
+
+@SETTINGS
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    s1=st.floats(1e-3, 0.5),
+    s2=st.floats(1e-3, 0.5),
+    sampler=st.sampled_from(ops.SAMPLERS),
+)
+def test_sigma_does_not_change_the_quadratic_normals_fit(seed, s1, s2, sampler):
+    f, _, _ = quadratic_from_seed(3, seed, 1.0)
+    q = torch.rand(4, 3, generator=torch.Generator().manual_seed(seed), dtype=F64) * 2 - 1
+    a = ops.polyfit_gradient(f, q, sigma=s1, k=32, sampler=sampler, seed=seed, degree=2)
+    b = ops.polyfit_gradient(f, q, sigma=s2, k=32, sampler=sampler, seed=seed, degree=2)
+    torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
+
+
+@SETTINGS
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    chunk=st.integers(1, 40),
+    sampler=st.sampled_from(ops.SAMPLERS),
+    method=st.sampled_from(["polyfit", "gad", "sfd"]),
+)
+def test_chunk_size_never_changes_a_stochastic_result(seed, chunk, sampler, method):
+    """Random samples are drawn per query index, so any chunking gives the same answer."""
+    q = torch.rand(37, 3, generator=torch.Generator().manual_seed(seed), dtype=F64) * 2 - 1
+    opts = dict(sigma=0.05, h=0.05, k=16, sampler=sampler, seed=seed, samples=4)
+    whole = ops.gradient(wiggly, q, method, **opts)
+    parts = ops.gradient(wiggly, q, method, chunk=chunk, **opts)
+    torch.testing.assert_close(parts, whole, atol=1e-12, rtol=1e-12)

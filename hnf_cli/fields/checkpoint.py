@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import hashlib
 import io
+import math
 import os
+import pickle
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +30,7 @@ from typing import Any
 import torch
 
 from hnf_cli import __version__
-from hnf_cli.errors import HnfError
+from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.fields.config import FieldConfig
 from hnf_cli.fields.field import HybridField, NormalizedField
 from hnf_cli.io.outputs import atomic_output
@@ -99,45 +101,70 @@ def save_checkpoint(checkpoint: Checkpoint, path: str | Path, *, force: bool = F
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Checkpoint:
     """Load and validate an hnf checkpoint; raise :class:`HnfError` with a clear reason."""
     path = Path(path)
+    recreate = "re-create it with `hnf train` (or `hnf finetune`)"
     if not path.exists():
-        raise HnfError(f"checkpoint {path} does not exist")
+        raise HnfError(f"checkpoint {path} does not exist; check the path (`hnf train` writes checkpoints)")
     if path.is_dir():
-        raise HnfError(f"checkpoint {path} is a folder, not a file")
+        raise HnfError(f"checkpoint {path} is a folder, not a file; pass the .ckpt file inside it")
     if path.stat().st_size == 0:
-        raise HnfError(f"checkpoint {path} is empty (0 bytes); re-create it with `hnf train`")
+        raise HnfError(f"checkpoint {path} is empty (0 bytes); {recreate}")
     if not zipfile.is_zipfile(path):
-        raise HnfError(f"{path} is not an hnf checkpoint (not a torch zip archive; corrupt or truncated?)")
+        raise HnfError(f"{path} is not an hnf checkpoint (not a torch zip archive; corrupt or truncated?); "
+                       f"{recreate}")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        # weights_only refused a pickled object other than tensors and plain values: the file
+        # could run code if loaded unsafely, so it is not loaded at all
+        raise HnfError(f"cannot load checkpoint {path} safely: it holds pickled Python objects besides tensors "
+                       f"and plain values (loading it could run code), so it was not loaded; {recreate}") from None
     except Exception as exc:  # torch raises many types here; all mean "not loadable safely"
-        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-        raise HnfError(f"cannot load checkpoint {path} safely: {reason}") from None
+        raise HnfError(f"cannot load checkpoint {path} safely ({_reason(exc)}); is it corrupt or truncated? "
+                       f"{recreate}") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
         raise HnfError(f"{path} is not an hnf field checkpoint (format tag missing); was it written by `hnf train`?")
     version = data.get("version")
-    if not isinstance(version, int):
-        raise HnfError(f"checkpoint {path} has no valid format version")
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise HnfError(f"checkpoint {path} has no valid format version; {recreate}")
     if version > FORMAT_VERSION:
         raise HnfError(f"checkpoint {path} has format version {version}, newer than this hnf supports "
                        f"({FORMAT_VERSION}); upgrade hnf")
     try:
         config = FieldConfig.from_dict(data["config"])
         module = HybridField(config)
-        module.load_state_dict(data["state_dict"])
+        try:
+            module.load_state_dict(data["state_dict"])
+        except (RuntimeError, TypeError, AttributeError):
+            raise HnfError(f"checkpoint {path} is damaged: its weights do not match its field config "
+                           f"({config.arch}); {recreate}") from None
         norm = data["normalization"]
         center = [float(c) for c in norm["center"]]
         scale = float(norm["scale"])
+    except HnfUsageError as exc:  # a bad config inside the file is the file's fault: exit 1, not 2
+        raise HnfError(f"checkpoint {path} has an invalid field config ({exc}); {recreate}") from None
     except HnfError:
         raise
     except Exception as exc:
-        reason = str(exc).splitlines()[0][:160] if str(exc) else ""
-        raise HnfError(f"checkpoint {path} is damaged: {type(exc).__name__}: {reason}") from None
-    if len(center) != config.dim or not scale > 0:
-        raise HnfError(f"checkpoint {path} has an invalid normalisation transform")
+        raise HnfError(f"checkpoint {path} is damaged ({type(exc).__name__}: {_reason(exc)}); {recreate}") from None
+    if len(center) != config.dim or not all(math.isfinite(c) for c in center) or not (
+            scale > 0 and math.isfinite(scale)):
+        raise HnfError(f"checkpoint {path} has an invalid normalisation transform (centre {center}, scale {scale}); "
+                       f"{recreate}")
+    bad = [name for name, value in module.state_dict().items()
+           if value.is_floating_point() and not bool(torch.isfinite(value).all())]
+    if bad:
+        raise HnfError(f"checkpoint {path} holds NaN or infinite weights ({', '.join(bad[:3])}), so training "
+                       f"diverged; {recreate} and a lower --lr")
     module.to(device).eval()
     return Checkpoint(field=module, center=center, scale=scale, source=data.get("source") or {},
                       training=data.get("training") or {}, parent=data.get("parent"),
                       sha256=file_sha256(path))
+
+
+def _reason(exc: BaseException) -> str:
+    """The first line of an exception's message (at most 160 characters), or its type."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+    return lines[0][:160] if lines else type(exc).__name__
 
 
 def load_field(path: str | Path, device: str | torch.device = "cpu") -> NormalizedField:

@@ -28,29 +28,30 @@ def load_mesh(path: str | Path) -> Mesh:
 
     path = Path(path)
     if not path.exists():
-        raise HnfError(f"mesh {path} does not exist")
+        raise HnfError(f"mesh {path} does not exist; check the path")
     if path.is_dir():
-        raise HnfError(f"mesh {path} is a folder, not a file")
+        raise HnfError(f"mesh {path} is a folder, not a file; pass the mesh file inside it")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise HnfUsageError(f"mesh {path} has unsupported format {path.suffix or '(none)'!r}; "
                             f"use one of {', '.join(MESH_SUFFIXES)}")
     if path.stat().st_size == 0:
-        raise HnfError(f"mesh {path} is empty (0 bytes)")
+        raise HnfError(f"mesh {path} is empty (0 bytes); pass a closed triangle mesh")
     try:
         loaded = trimesh.load(path, force="mesh", process=True)
     except Exception as exc:
         reason = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
-        raise HnfError(f"cannot read mesh {path}: {reason}") from None
+        raise HnfError(f"cannot read mesh {path}: {reason}; is it really a {path.suffix} mesh file?") from None
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
     vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
     if len(faces) == 0 or len(vertices) < 4:
         raise HnfError(f"mesh {path} has no triangles; a closed triangle mesh is needed")
     if not np.isfinite(vertices).all():
-        raise HnfError(f"mesh {path} has non-finite vertex coordinates")
+        raise HnfError(f"mesh {path} has NaN or infinite vertex coordinates; fix or re-export the mesh")
     area = float(loaded.area)
     extent = float(np.ptp(vertices, axis=0).max())
     if not area > 1e-12 * max(extent, 1e-300) ** 2 or extent == 0:
-        raise HnfError(f"mesh {path} is degenerate (zero area or zero extent)")
+        raise HnfError(f"mesh {path} is degenerate (zero area or zero extent); pass a closed mesh that "
+                       "encloses a volume")
     if not loaded.is_watertight:
         raise HnfError(f"mesh {path} is not watertight, so it has no valid signed distance; "
                        "close its holes first (e.g. with MeshLab or pymeshlab)")

@@ -129,16 +129,54 @@ def atomic_output(path: str | Path, *, force: bool) -> Iterator[Path]:
     path = check_output_path(path, force)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as exc:  # disk full, permissions, a vanished folder: one clear line, not a traceback
+            raise HnfError(f"cannot write output {path}: {_os_reason(exc)}; check the free space and "
+                           "permissions of its folder") from exc
         if not tmp.exists():
             raise HnfError(f"internal error: nothing was written for output {path}")
-        if not force and path.exists():
-            raise HnfUsageError(f"output {path} exists; pass --force to overwrite")
-        os.replace(tmp, path)
+        _commit(tmp, path, force)
     except BaseException:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+
+
+def _commit(tmp: Path, path: Path, force: bool) -> None:
+    """Move the finished ``tmp`` onto ``path`` atomically.
+
+    Without ``force`` the move must not replace a file that another process created
+    meanwhile (two jobs writing one output at once): a hard link creates ``path`` only
+    if it does not exist, atomically; filesystems without hard links fall back to a
+    check and a rename.
+    """
+    exists = HnfUsageError(f"output {path} exists; pass --force to overwrite")
+    try:
+        if force:
+            os.replace(tmp, path)
+            return
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            raise exists from None
+        except OSError:  # no hard links here (some network or FAT filesystems)
+            if path.exists() or path.is_symlink():
+                raise exists from None
+            os.replace(tmp, path)
+            return
+        with contextlib.suppress(OSError):
+            tmp.unlink()  # path now holds the data; the second name goes
+    except OSError as exc:
+        raise HnfError(f"cannot write output {path}: {_os_reason(exc)}; check the free space and permissions "
+                       "of its folder") from exc
+
+
+def _os_reason(exc: OSError) -> str:
+    if exc.strerror:
+        return exc.strerror
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 # --------------------------------------------------------------------------- writers
@@ -629,6 +667,8 @@ def _hdf5_attr(key: str, value: Any) -> Any:
         return "none"
     if isinstance(value, np.generic):
         value = value.item()
+    if isinstance(value, int) and not isinstance(value, bool) and not -(2**63) <= value < 2**63:
+        return str(value)  # HDF5 integers hold 64 bits; a larger Python int is kept exactly as text
     if isinstance(value, (bool, int, float, str)):
         return value
     if isinstance(value, os.PathLike):

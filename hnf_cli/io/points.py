@@ -15,10 +15,11 @@ Supported inputs (chosen by the file extension, case-insensitive):
   columns are used.
 - ``-``: the same text table read from standard input.
 
-Errors: a missing file, an unknown extension or a bad ``dim`` raise
-:class:`~hnf_cli.errors.HnfUsageError` (exit code 2); a file whose content
-cannot be used (unreadable, empty, wrong shape, NaN or infinite values)
-raises :class:`~hnf_cli.errors.HnfError` (exit code 1).
+Errors: an unknown extension or a bad ``dim`` raise
+:class:`~hnf_cli.errors.HnfUsageError` (exit code 2); a missing file or one
+whose content cannot be used (unreadable, empty, wrong shape, NaN or infinite
+values) raises :class:`~hnf_cli.errors.HnfError` (exit code 1, like a missing
+checkpoint or mesh).
 """
 
 from __future__ import annotations
@@ -66,11 +67,10 @@ def read_points(path: str | Path, *, dim: int = 3) -> np.ndarray:
     Raises
     ------
     HnfUsageError
-        The file does not exist, is a folder, has an unsupported extension, or
-        ``dim`` is not a positive integer.
+        The file has an unsupported extension, or ``dim`` is not a positive integer.
     HnfError
-        The file cannot be read, holds no points, has the wrong shape, or
-        holds NaN or infinite values.
+        The file does not exist, is a folder, cannot be read, holds no points,
+        has the wrong shape, or holds NaN or infinite values.
     """
     if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim < 1:
         raise HnfUsageError(f"dim must be a positive integer, got {dim!r}")
@@ -80,9 +80,9 @@ def read_points(path: str | Path, *, dim: int = 3) -> np.ndarray:
     path = Path(path)
     suffix = path.suffix.lower()
     if not path.exists():
-        raise HnfUsageError(f"points file {path} does not exist; check the path")
+        raise HnfError(f"points file {path} does not exist; check the path")
     if path.is_dir():
-        raise HnfUsageError(f"points path {path} is a folder; pass a points file")
+        raise HnfError(f"points path {path} is a folder; pass a points file")
     if suffix not in SUPPORTED_EXTENSIONS:
         raise HnfUsageError(
             f"cannot read points from {path}: unknown extension {suffix or '(none)'!r}; "
@@ -244,7 +244,8 @@ def _read_npy(path: Path) -> np.ndarray:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
         raise HnfError(
-            f"cannot read points from {path}: not a numeric .npy array file ({_reason(exc).split('.')[0]})"
+            f"cannot read points from {path}: not a numeric .npy array file ({_reason(exc).split('.')[0]}); "
+            "save the points as a float array of shape (N, 3) with numpy.save"
         ) from exc
     return _as_float(arr, str(path))
 
