@@ -1,4 +1,5 @@
-"""Field speed: evaluations/s and training steps/s of hnf's fields against a reference.
+"""Field speed: evaluations/s, training steps/s and fine-tuning (double-backward) steps/s
+of hnf's fields against a reference.
 
 Both run in the same process, interleaved, on the same points; figures are medians of
 repeated timings and ratios ours/reference. Writes benchmarks/results/fields.{json,md}.
@@ -23,6 +24,7 @@ from reference_field import ReferenceField  # noqa: E402
 
 from hnf_cli.fields.config import FieldConfig  # noqa: E402
 from hnf_cli.fields.field import HybridField  # noqa: E402
+from hnf_cli.training.losses import gradient_matching_loss  # noqa: E402
 from hnf_cli.training.train import make_adam  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -55,6 +57,29 @@ def train_step_fn(model, optimizer, x, y):
     return step
 
 
+def reference_finetune_step_fn(model, optimizer, x, y, g):
+    """The straightforward fine-tuning step: value + AD gradient through create_graph."""
+    def step():
+        xg = x.detach().requires_grad_(True)
+        out = model(xg).reshape(-1)
+        grad, = torch.autograd.grad(out.sum(), xg, create_graph=True)
+        loss = torch.mean((out - y) ** 2) + torch.mean(((grad - g) ** 2).sum(-1))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    return step
+
+
+def finetune_step_fn(model, optimizer, x, y, g):
+    """hnf's fine-tuning step (:func:`~hnf_cli.training.losses.gradient_matching_loss`)."""
+    def step():
+        loss, _, _ = gradient_matching_loss(model, x, y, g, 1.0)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    return step
+
+
 def bench_arch(arch: str, n: int, repeats: int) -> dict:
     torch.manual_seed(0)
     config = FieldConfig.preset(arch)
@@ -71,10 +96,14 @@ def bench_arch(arch: str, n: int, repeats: int) -> dict:
     our_opt = make_adam(list(ours.parameters()), 1e-3, torch.device("cpu"))
     t_ref_step, t_step, step_ratio = timed_pair(train_step_fn(ref, ref_opt, x, y),
                                                 train_step_fn(ours, our_opt, x, y), repeats)
+    g = torch.nn.functional.normalize(x, dim=-1)
+    t_ref_ft, t_ft, ft_ratio = timed_pair(reference_finetune_step_fn(ref, ref_opt, x, y, g),
+                                          finetune_step_fn(ours, our_opt, x, y, g), repeats)
     return {
         "arch": arch, "points": n, "parameters": sum(p.numel() for p in ours.parameters()),
         "eval_per_s": n / t_eval, "ref_eval_per_s": n / t_ref_eval, "eval_ratio": eval_ratio,
         "steps_per_s": 1 / t_step, "ref_steps_per_s": 1 / t_ref_step, "step_ratio": step_ratio,
+        "ft_steps_per_s": 1 / t_ft, "ref_ft_steps_per_s": 1 / t_ref_ft, "ft_ratio": ft_ratio,
     }
 
 
@@ -90,11 +119,13 @@ def main() -> None:
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "fields.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [f"Fields at {args.points} points, {meta['threads']} threads, torch {meta['torch']} ({meta['date']})", "",
-             "| arch | evals/s | reference | ratio | train steps/s | reference | ratio |",
-             "|---|---|---|---|---|---|---|"]
+             "| arch | evals/s | reference | ratio | train steps/s | reference | ratio "
+             "| fine-tune steps/s | reference | ratio |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['arch']} | {r['eval_per_s']:.3g} | {r['ref_eval_per_s']:.3g} | {r['eval_ratio']:.2f}x "
-                     f"| {r['steps_per_s']:.2f} | {r['ref_steps_per_s']:.2f} | {r['step_ratio']:.2f}x |")
+                     f"| {r['steps_per_s']:.2f} | {r['ref_steps_per_s']:.2f} | {r['step_ratio']:.2f}x "
+                     f"| {r['ft_steps_per_s']:.2f} | {r['ref_ft_steps_per_s']:.2f} | {r['ft_ratio']:.2f}x |")
     table = "\n".join(lines)
     (RESULTS / "fields.md").write_text(table + "\n")
     print(table)

@@ -1,7 +1,7 @@
 """Operator speed: the cost of the polynomial fit, hnf vs the authors' set-up, memory.
 
     python benchmarks/operator_speed.py [--checkpoint runs/bunny.ckpt] [--mesh ../shared/meshes/bunny.obj]
-        [--repeats 5] [--quick] [--parts a,b,c] [--threads N] [--out benchmarks/results/operator_speed]
+        [--repeats 5] [--quick] [--parts a,b,c,d] [--threads N] [--out benchmarks/results/operator_speed]
 
 (a) Overhead of the fit. For N = 4096 queries, k = 256, sigma = 1e-2 (normalised frame):
     ``polyfit_gradient(field, pts, sampler=s)`` for s in iid / sobol / shared against
@@ -26,6 +26,12 @@
     the field and points are loaded; ``ru_maxrss`` is not used because a forked child
     inherits the parent's size in it). Targets: below 2 GB at 2^18, not growing with N.
     The 2^18 run takes a few minutes on an idle 2-core CPU (23 min when it was shared).
+(d) Mean curvature at the accuracy of the authors' set-up: as (b) with the quadratic fit,
+    ``curvature(field, pts, "mean", "polyfit", sigma=1e-2, k, sampler)``, scored by the
+    mean RRE against the mesh's cotangent mean curvature (normalised frame). Reference:
+    ``ReferenceField`` with iid k = 256; hnf: the shared or Sobol sampler at the smallest
+    k in {32, 64, 128} whose RRE is within 3% of hnf's iid k = 256; hnf iid k = 256 timed
+    too (faster field x fewer samples). Needs the bunny checkpoint and mesh.
 
 The field is the bunny checkpoint when it exists (needed for (b)); otherwise (a) and (c)
 use a fresh default NGP field with tables uniform in +-1e-2. ``--parts`` reruns some
@@ -54,10 +60,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_field import ReferenceField  # noqa: E402
 
 from hnf_cli.evaluation.ground_truth import cached_mesh_ground_truth  # noqa: E402
-from hnf_cli.evaluation.metrics import normal_metrics  # noqa: E402
+from hnf_cli.evaluation.metrics import curvature_metrics, normal_metrics  # noqa: E402
 from hnf_cli.fields.checkpoint import load_checkpoint  # noqa: E402
 from hnf_cli.fields.config import FieldConfig  # noqa: E402
 from hnf_cli.fields.field import HybridField  # noqa: E402
+from hnf_cli.operators import curvature  # noqa: E402
 from hnf_cli.operators.engine import chunk_size  # noqa: E402
 from hnf_cli.operators.polyfit import n_coefficients, polyfit_gradient  # noqa: E402
 from hnf_cli.operators.sampling import block_queries, make_sampler  # noqa: E402
@@ -66,6 +73,7 @@ SIGMA = 1e-2
 K_CANDIDATES = (32, 64, 128)
 FAST_SAMPLERS = ("shared", "sobol")
 TOLERANCE = 1.03  # "within 3%" of the iid k=256 mean angle error
+ALL_PARTS = ("a", "b", "c", "d")
 
 
 def _timed(fn) -> tuple[float, object]:
@@ -210,6 +218,67 @@ def versus_reference(field: HybridField, pts: torch.Tensor, normals: np.ndarray,
     }
 
 
+# --------------------------------------------------------------------------- (d)
+
+
+def gt_mean_curvature(ckpt, mesh: Path, n: int, seed: int) -> np.ndarray:
+    """Ground-truth mean curvature at the points of :func:`gt_points`, normalised frame."""
+    return cached_mesh_ground_truth(mesh, n_samples=n, seed=seed)["mean_curvature"] / ckpt.scale
+
+
+def curvature_versus_reference(field: HybridField, pts: torch.Tensor, gt_mean: np.ndarray, repeats: int,
+                               seed: int) -> dict:
+    """(d): mean curvature by the quadratic fit, hnf vs the authors' set-up at its RRE."""
+    ref = ReferenceField(field.config).load_from(field).eval().requires_grad_(False)
+
+    def mean_h(f, k: int, s: str) -> torch.Tensor:
+        return curvature(f, pts, "mean", "polyfit", sigma=SIGMA, k=k, sampler=s, seed=seed)[0]
+
+    def rre(v: torch.Tensor) -> float:
+        return curvature_metrics(v.double().numpy(), gt_mean)["rre_mean"]
+
+    t, v = _timed(lambda: mean_h(field, 256, "iid"))
+    base = rre(v)
+    trials = []
+    for k in K_CANDIDATES:
+        for s in FAST_SAMPLERS:
+            tk, vk = _timed(lambda k=k, s=s: mean_h(field, k, s))
+            e = rre(vk)
+            trials.append({"k": k, "sampler": s, "rre_mean": e, "relative": e / base, "seconds": tk,
+                           "qualifies": e <= TOLERANCE * base})
+    ok = [r for r in trials if r["qualifies"]]
+    if ok:
+        k_min = min(r["k"] for r in ok)
+        choice = min((r for r in ok if r["k"] == k_min), key=lambda r: r["rre_mean"])
+    else:
+        choice = {"k": 256, "sampler": "shared"}
+    k_c, s_c = choice["k"], choice["sampler"]
+    runs = {
+        "reference iid k=256": lambda: mean_h(ref, 256, "iid"),
+        "hnf iid k=256": lambda: mean_h(field, 256, "iid"),
+        f"hnf {s_c} k={k_c}": lambda: mean_h(field, k_c, s_c),
+    }
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    outputs: dict[str, torch.Tensor] = {}
+    for _ in range(repeats):
+        for name, fn in runs.items():
+            dt, out = _timed(fn)
+            times[name].append(dt)
+            outputs[name] = out
+    med = {name: statistics.median(ts) for name, ts in times.items()}
+    ref_name, hnf_iid, hnf_fast = list(runs)
+    rounds = [r / f for r, f in zip(times[ref_name], times[hnf_fast])]
+    return {
+        "queries": len(pts), "sigma": SIGMA, "degree": 2, "iid256_rre_mean": base, "iid256_seconds_first": t,
+        "reference_rre_mean": rre(outputs[ref_name]), "trials": trials, "tolerance": TOLERANCE,
+        "chosen": {"k": k_c, "sampler": s_c}, "chosen_rre_mean": rre(outputs[hnf_fast]),
+        "claim_holds_accuracy": bool(ok), "times": times, "median_seconds": med,
+        "speedup": med[ref_name] / med[hnf_fast], "speedup_median_of_rounds": statistics.median(rounds),
+        "field_speedup": med[ref_name] / med[hnf_iid], "sample_speedup": med[hnf_iid] / med[hnf_fast],
+        "names": {"reference": ref_name, "hnf_iid": hnf_iid, "hnf_fast": hnf_fast},
+    }
+
+
 # --------------------------------------------------------------------------- (c)
 
 _MEMORY_SCRIPT = textwrap.dedent(
@@ -314,6 +383,28 @@ def markdown(result: dict) -> str:
                   f"median of per-round ratios {b['speedup_median_of_rounds']:.2f}x) = faster field "
                   f"{b['field_speedup']:.2f}x x fewer samples {b['sample_speedup']:.2f}x. "
                   f"Target >= 3x. Accuracy criterion met: {'yes' if b['claim_holds_accuracy'] else 'NO'}."]
+    d = result.get("curvature_versus_reference")
+    if d is not None:
+        n = d["names"]
+        lines += ["", f"(d) Mean curvature at the accuracy of the authors' set-up{_carried(d)}: {d['queries']} bunny "
+                  f"surface points, sigma = {d['sigma']:g}, quadratic fit, mean RRE against the cotangent mean "
+                  f"curvature (normalised frame). Criterion: RRE within 3% of iid k = 256 "
+                  f"({d['iid256_rre_mean']:.4f}; <= {d['tolerance'] * d['iid256_rre_mean']:.4f}).", "",
+                  "| k | sampler | RRE | vs iid k=256 | within 3% |", "|---|---|---|---|---|",
+                  f"| 256 | iid | {d['iid256_rre_mean']:.4f} | 1.000 | - |"]
+        for r in d["trials"]:
+            lines.append(f"| {r['k']} | {r['sampler']} | {r['rre_mean']:.4f} | {r['relative']:.4f} | "
+                         f"{'yes' if r['qualifies'] else 'no'} |")
+        lines += ["", "| set-up | RRE | median time (s) | runs (s) |", "|---|---|---|---|"]
+        errs = {n["reference"]: d["reference_rre_mean"], n["hnf_iid"]: d["iid256_rre_mean"],
+                n["hnf_fast"]: d["chosen_rre_mean"]}
+        for name, ts in d["times"].items():
+            lines.append(f"| {name} | {errs[name]:.4f} | {d['median_seconds'][name]:.2f} | "
+                         f"{', '.join(f'{t:.2f}' for t in ts)} |")
+        lines += ["", f"Speedup {n['reference']} -> {n['hnf_fast']}: **{d['speedup']:.2f}x** (ratio of medians; "
+                  f"median of per-round ratios {d['speedup_median_of_rounds']:.2f}x) = faster field "
+                  f"{d['field_speedup']:.2f}x x fewer samples {d['sample_speedup']:.2f}x. "
+                  f"Target >= 5x. Accuracy criterion met: {'yes' if d['claim_holds_accuracy'] else 'NO'}."]
     c = result.get("memory")
     if c:
         rows = c["runs"]
@@ -338,8 +429,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="memory run at 2^16 instead of 2^18")
-    parser.add_argument("--parts", default="a,b,c",
-                        help="parts to run (a,b,c); the others are carried over from an existing <out>.json")
+    parser.add_argument("--parts", default="a,b,c,d",
+                        help="parts to run (a,b,c,d); the others are carried over from an existing <out>.json")
     parser.add_argument("--skip-memory", action="store_true", help="same as leaving c out of --parts")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/operator_speed"))
     parser.add_argument("--threads", type=int, default=None,
@@ -356,13 +447,14 @@ def main(argv: list[str] | None = None) -> None:
     field, source, ckpt = make_field(args.checkpoint)
     if ckpt is not None and args.mesh.is_file():
         pts, normals = gt_points(ckpt, args.mesh, args.queries, args.seed)
+        gt_mean = gt_mean_curvature(ckpt, args.mesh, args.queries, args.seed)
     else:
         pts = torch.rand(args.queries, 3, generator=torch.Generator().manual_seed(args.seed)) * 1.6 - 0.8
-        normals = None
+        normals = gt_mean = None
     print(f"field: {source}", flush=True)
     previous: dict = {}
     json_path = args.out.with_suffix(".json")
-    if parts != {"a", "b", "c"} and json_path.is_file():
+    if parts != set(ALL_PARTS) and json_path.is_file():
         previous = json.loads(json_path.read_text())
     result: dict = {}
     if "a" in parts:
@@ -376,19 +468,28 @@ def main(argv: list[str] | None = None) -> None:
                                           "date": date, "threads": torch.get_num_threads()}
         else:
             print("(b) skipped: needs the bunny checkpoint and mesh", flush=True)
+    if "d" in parts:
+        if gt_mean is not None:
+            print("(d) curvature, hnf vs reference", flush=True)
+            result["curvature_versus_reference"] = {
+                **curvature_versus_reference(field, pts, gt_mean, args.repeats, args.seed), "date": date,
+                "threads": torch.get_num_threads()}
+        else:
+            print("(d) skipped: needs the bunny checkpoint and mesh", flush=True)
     if "c" in parts:
         runs = []
         for n in (2**14, 2**16 if args.quick else 2**18):
             print(f"(c) memory, N = {n}", flush=True)
             runs.append(memory_run(args.checkpoint, n, 256))
         result["memory"] = {"runs": runs, "date": date}
-    for key in ("fit_overhead", "versus_reference", "memory"):
+    for key in ("fit_overhead", "versus_reference", "memory", "curvature_versus_reference"):
         old = previous.get(key)
         if key not in result and isinstance(old, dict) and "date" in old:
             result[key] = {**old, "carried_over": True}
     result["meta"] = {"field": source, "torch": torch.__version__, "threads": torch.get_num_threads(),
                       "machine": platform.processor() or platform.machine(), "date": date,
-                      "parts": ",".join(sorted(parts)), "total_seconds": time.perf_counter() - t0}
+                      "parts": ",".join(sorted(parts)), "total_seconds": time.perf_counter() - t0,
+                      "quick": bool(args.quick)}
     text = markdown(result)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(result, indent=2))

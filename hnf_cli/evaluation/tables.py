@@ -1,6 +1,7 @@
 """Assemble per-shape ``hnf evaluate`` reports into the paper's tables (Markdown).
 
     python -m hnf_cli.evaluation.tables table1 OUT.md SHAPE.eval.json ...
+    python -m hnf_cli.evaluation.tables table2 OUT.md DIR SHAPE ...
 
 Table 1 layout (the paper's appendix table): per shape L2, Ang, AA@1, AA@2 for AD, FD
 and Ours (polynomial fit) with the chosen h and sigma, RRE for FD and Ours, then a mean
@@ -108,9 +109,166 @@ def _win_counts(reports: list[dict[str, Any]], names: list[str]) -> str:
     return text
 
 
+TABLE2_VARIANTS: tuple[tuple[str, str], ...] = (
+    ("pre", "pre-trained (-)"),
+    ("eikonal", "Eikonal*"),
+    ("fd-eikonal", "FD-Eikonal*"),
+    ("ft-fd", "FD fine-tuning"),
+    ("ft-polyfit", "Ours (polyfit fine-tuning)"),
+)
+"""Table 2's rows: file stem of each variant and its label (* = trained from scratch
+with the regulariser)."""
+
+
+def _run_seconds(run: dict[str, Any] | None) -> float:
+    """Wall time of the job that made a variant (train or finetune report)."""
+    if not run:
+        return float("nan")
+    for key in ("total_seconds", "seconds"):
+        if isinstance(run.get(key), (int, float)):
+            return float(run[key])
+    return float("nan")
+
+
+def _run_choice(run: dict[str, Any] | None) -> str:
+    if not run or "chosen" not in run:
+        return ""
+    return ", ".join(f"{k} {v:.3g}" for k, v in run["chosen"].items())
+
+
+def table2_markdown(shapes: dict[str, dict[str, dict[str, Any]]],
+                    runs: dict[str, dict[str, dict[str, Any] | None]]) -> str:
+    """Table 2 (effect of fine-tuning) as Markdown.
+
+    Parameters
+    ----------
+    shapes
+        ``{shape: {variant: hnf evaluate report}}`` with variants from :data:`TABLE2_VARIANTS`.
+    runs
+        ``{shape: {variant: hnf train / hnf finetune --json report or None}}`` (wall times,
+        chosen sigma or h).
+    """
+    head = "| shape | model | L2 | Ang (deg) | AA@1 (%) | AA@2 (%) | CD | F-score (%) | wall time (s) | chosen |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    sums: dict[str, dict[str, list[float]]] = {}
+    checks = []
+    for shape, variants in shapes.items():
+        for variant, label in TABLE2_VARIANTS:
+            report = variants.get(variant)
+            if report is None:
+                continue
+            ad = _rows(report)[0].get("ad", {})
+            surface = report.get("surface") or {}
+            row = {"l2": ad.get("l2", float("nan")), "ang_deg": ad.get("ang_deg", float("nan")),
+                   "aa1": ad.get("aa1", float("nan")), "aa2": ad.get("aa2", float("nan")),
+                   "cd": surface.get("chamfer", float("nan")), "fscore": 100 * surface.get("fscore", float("nan")),
+                   "seconds": _run_seconds(runs.get(shape, {}).get(variant))}
+            for key, value in row.items():
+                sums.setdefault(variant, {}).setdefault(key, []).append(value)
+            lines.append(f"| {shape} | {label} | {row['l2']:.4f} | {row['ang_deg']:.2f} | {row['aa1']:.2f} | "
+                         f"{row['aa2']:.2f} | {row['cd']:.3e} | {row['fscore']:.2f} | {row['seconds']:.0f} | "
+                         f"{_run_choice(runs.get(shape, {}).get(variant))} |")
+        pre, ours = variants.get("pre"), variants.get("ft-polyfit")
+        if pre and ours:
+            a0, a1 = _rows(pre)[0]["ad"]["ang_deg"], _rows(ours)[0]["ad"]["ang_deg"]
+            c0, c1 = pre["surface"]["chamfer"], ours["surface"]["chamfer"]
+            checks.append((shape, a1 / a0, c1 / c0 - 1))
+    for variant, label in TABLE2_VARIANTS:
+        if variant not in sums:
+            continue
+        m = {k: _mean(v) for k, v in sums[variant].items()}
+        lines.append(f"| **mean** | {label} | {m['l2']:.4f} | {m['ang_deg']:.2f} | {m['aa1']:.2f} | "
+                     f"{m['aa2']:.2f} | {m['cd']:.3e} | {m['fscore']:.2f} | {m['seconds']:.0f} | |")
+    out = lines + [""]
+    if checks:
+        out.append("Polynomial-fit fine-tuning against the pre-trained field (target: AD angle ratio <= 0.5, "
+                   "Chamfer change within +-5 %):")
+        out.append("")
+        for shape, ratio, cd in checks:
+            ok = ratio <= 0.5 and abs(cd) <= 0.05
+            out.append(f"- {shape}: angle ratio {ratio:.2f}, Chamfer {100 * cd:+.1f} % -> {'met' if ok else 'MISSED'}")
+    return "\n".join(out) + "\n"
+
+
+def plot_table2_curves(runs: dict[str, dict[str, dict[str, Any] | None]],
+                       shapes: dict[str, dict[str, dict[str, Any]]], path: Path) -> Path | None:
+    """Accuracy (AD normal angle on the selection points) against fine-tuning wall time,
+    one panel per shape, one line per fine-tuning member; dashed lines: the pre-trained
+    field and the eikonal baselines (their angle from ``hnf evaluate``). None without
+    matplotlib or curves."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    names = [s for s in runs if any((runs[s].get(v) or {}).get("members") for v in ("ft-fd", "ft-polyfit"))]
+    if not names:
+        return None
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
+    for ax, shape in zip(axes[0], names):
+        for variant, colour in (("ft-fd", "tab:orange"), ("ft-polyfit", "tab:blue")):
+            for member in (runs[shape].get(variant) or {}).get("members", []):
+                curve = member.get("curve") or []
+                if curve:
+                    t, _, a = zip(*curve)
+                    param = next(k for k in member if k in ("sigma", "h"))
+                    ax.plot(t, a, marker=".", color=colour,
+                            label=f"{'FD' if variant == 'ft-fd' else 'polyfit'} {param} {member[param]:.3g}")
+        for variant, style in (("pre", "k--"), ("eikonal", "g:"), ("fd-eikonal", "m:")):
+            report = shapes.get(shape, {}).get(variant)
+            if report:
+                ax.axhline(_rows(report)[0]["ad"]["ang_deg"], linestyle=style[1:], color=style[0],
+                           label=dict(TABLE2_VARIANTS)[variant])
+        ax.set_title(shape)
+        ax.set_xlabel("fine-tuning wall time (s, targets included)")
+        ax.set_ylabel("AD normal angle error (deg)")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def _load_json(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def table2_main(out: Path, directory: Path, shapes: list[str]) -> int:
+    evals = {s: {v: r for v, _ in TABLE2_VARIANTS if (r := _load_json(directory / f"{s}.{v}.eval.json"))}
+             for s in shapes}
+    runs = {s: {v: _load_json(directory / f"{s}.{v}.run.json") for v, _ in TABLE2_VARIANTS} for s in shapes}
+    first = next((r for v in evals.values() for r in v.values()), None)
+    if first is None:
+        print(f"no evaluation reports in {directory}", file=sys.stderr)
+        return 1
+    header = (f"# Table 2: effect of fine-tuning ({len(shapes)} shapes, {first.get('eval_points')} evaluation "
+              "points per shape)\n\n"
+              "Autodiff surface normals of each model (L2, mean angle, AA@1/AA@2 against area-weighted vertex "
+              "normals) and its marching-cubes surface (Chamfer distance in the normalised frame, F-score). "
+              "* = trained from scratch with the regulariser; fine-tuning starts from the pre-trained field. "
+              "Wall time of the job that made the model on this machine.\n\n")
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(header + table2_markdown(evals, runs))
+    tmp.replace(out)
+    plot = plot_table2_curves(runs, evals, out.with_name(out.stem + "-curves.png"))
+    print(out.read_text())
+    if plot is not None:
+        print(f"accuracy-vs-time plot: {plot}")
+    return 0
+
+
 def main(argv: list[str]) -> int:
+    if len(argv) >= 4 and argv[0] == "table2":
+        return table2_main(Path(argv[1]), Path(argv[2]), argv[3:])
     if len(argv) < 3 or argv[0] != "table1":
-        print("usage: python -m hnf_cli.evaluation.tables table1 OUT.md REPORT.json ...", file=sys.stderr)
+        print("usage: python -m hnf_cli.evaluation.tables table1 OUT.md REPORT.json ...\n"
+              "       python -m hnf_cli.evaluation.tables table2 OUT.md DIR SHAPE ...", file=sys.stderr)
         return 2
     out = Path(argv[1])
     paths = [Path(p) for p in argv[2:]]

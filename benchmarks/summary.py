@@ -1,0 +1,256 @@
+"""The performance report of `make bench`: every target of issue 6, measured figure, met or not.
+
+    python benchmarks/summary.py [--results benchmarks/results] [--quick] [--gpu-note TEXT]
+
+Reads the results JSON files present in ``--results`` (``fields.json`` from
+bench_fields.py, ``operator_speed.json`` and ``operator_accuracy.json`` from the
+operator benchmarks, ``samples.json``, ``memory.json``, ``end_to_end.json``) and writes
+``bench.json`` and ``bench.md`` there: one table "target | measured | met?" with a row for
+every target of the issue, a table of the inputs (date, threads, smoke or not), and the
+detail tables of each benchmark (their own ``.md`` files). A missing input gives "not
+run" in its rows; a smoke input (``--quick``) is flagged in its rows. Every figure is a
+ratio measured side by side in one process or a size, never an absolute time compared
+across runs (except the end-to-end wall times, which are reported as they are).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+INPUTS = {
+    "fields": ("fields.json", "bench_fields.py (make bench-fields)"),
+    "operator_speed": ("operator_speed.json", "operator_speed.py (make bench-operators)"),
+    "operator_accuracy": ("operator_accuracy.json", "operator_accuracy.py (make bench-operators)"),
+    "samples": ("samples.json", "bench_samples.py (make bench-samples)"),
+    "memory": ("memory.json", "bench_memory.py (make bench-memory)"),
+    "end_to_end": ("end_to_end.json", "bench_end_to_end.py (make bench-end-to-end)"),
+}
+DETAILS = (("Fields: evaluation, training step, fine-tuning step", "fields"),
+           ("Operators: fit overhead, hnf vs the authors' set-up, memory at k = 256", "operator_speed"),
+           ("Samples needed (accuracy against k)", "samples"),
+           ("Memory at 2^14 and 2^22 queries", "memory"),
+           ("End to end", "end_to_end"),
+           ("Operator accuracy", "operator_accuracy"))
+NOT_RUN = "not run"
+GPU_NOTE = ("no GPU is lent to this task: nothing in this report ran with `--device cuda`, and no GPU "
+            "figure is claimed")
+
+
+def load_inputs(results: Path) -> dict[str, dict | None]:
+    out: dict[str, dict | None] = {}
+    for key, (name, _) in INPUTS.items():
+        path = results / name
+        try:
+            out[key] = json.loads(path.read_text()) if path.is_file() else None
+        except (OSError, json.JSONDecodeError):
+            out[key] = None
+    return out
+
+
+def _row(target: str, measured: str, met: str, source: str, note: str = "") -> dict:
+    return {"target": target, "measured": measured, "met": met, "source": source, "note": note}
+
+
+def _yes(ok: bool) -> str:
+    return "yes" if ok else "NO"
+
+
+def _smoke(data: dict | None) -> str:
+    return " [smoke run]" if data and (data.get("meta") or {}).get("quick") else ""
+
+
+def _ngp(fields: dict) -> dict | None:
+    return next((r for r in fields.get("rows", []) if r.get("arch") == "ngp"), None)
+
+
+def target_rows(inp: dict[str, dict | None], gpu_note: str = GPU_NOTE, results: Path = RESULTS) -> list[dict]:
+    rows: list[dict] = []
+    fields, speed, samples = inp.get("fields"), inp.get("operator_speed"), inp.get("samples")
+    memory, e2e = inp.get("memory"), inp.get("end_to_end")
+
+    # ---- training and fine-tuning steps
+    ngp = _ngp(fields) if fields else None
+    t = "Training step, ngp, 2^14 points: >= 3x the reference (loop per level, dense Adam)"
+    if ngp is None:
+        rows.append(_row(t, NOT_RUN, NOT_RUN, "fields.json"))
+    else:
+        rows.append(_row(t, f"{ngp['step_ratio']:.2f}x ({ngp['steps_per_s']:.2f} vs {ngp['ref_steps_per_s']:.2f} "
+                         f"steps/s at {ngp['points']} points)", _yes(ngp["step_ratio"] >= 3), "fields.json",
+                         f"field evaluation alone {ngp['eval_ratio']:.2f}x"))
+    t = "Fine-tuning (double-backward) step, ngp, 2^14 points: >= 2x its reference"
+    if ngp is None or "ft_ratio" not in ngp:
+        rows.append(_row(t, NOT_RUN, NOT_RUN, "fields.json",
+                         "" if ngp is None else "fields.json predates the fine-tuning column: rerun bench-fields"))
+    else:
+        rows.append(_row(t, f"{ngp['ft_ratio']:.2f}x ({ngp['ft_steps_per_s']:.2f} vs {ngp['ref_ft_steps_per_s']:.2f} "
+                         "steps/s)", _yes(ngp["ft_ratio"] >= 2), "fields.json"))
+
+    # ---- operators vs the authors' set-up
+    for key, what, metric in (("versus_reference", "Normals", "ang_deg"),
+                              ("curvature_versus_reference", "Mean curvature", "rre_mean")):
+        t = (f"{what} at the accuracy of the authors' set-up (reference field, iid k = 256, per-query least "
+             "squares): >= 5x faster end to end")
+        part = (speed or {}).get(key)
+        if part is None:
+            rows.append(_row(t, NOT_RUN, NOT_RUN, "operator_speed.json"))
+            continue
+        names, unit = part["names"], " deg" if metric == "ang_deg" else " RRE"
+        ref_err = part[f"reference_{metric}"]
+        chosen_err = part[f"chosen_{metric}"]
+        measured = (f"{part['speedup']:.2f}x ({names['reference']} -> {names['hnf_fast']}; "
+                    f"{ref_err:.3f} -> {chosen_err:.3f}{unit})")
+        met = _yes(part["speedup"] >= 5 and part["claim_holds_accuracy"])
+        note = (f"faster field {part['field_speedup']:.2f}x x fewer samples {part['sample_speedup']:.2f}x; "
+                f"accuracy criterion {'met' if part['claim_holds_accuracy'] else 'NOT met'}; "
+                f"{part['queries']} queries")
+        rows.append(_row(t, measured + _smoke(speed), met, "operator_speed.json", note))
+
+    # ---- fit overhead
+    t = "Polynomial fit within 1.15x of the k field evaluations it needs (k = 256)"
+    part = (speed or {}).get("fit_overhead")
+    if part is None:
+        rows.append(_row(t, NOT_RUN, NOT_RUN, "operator_speed.json"))
+    else:
+        ratios = {r["sampler"]: r["ratio"] for r in part["rows"]}
+        work = {r["sampler"]: r["ratio_from_overhead"] for r in part["rows"]}
+        rows.append(_row(t, ", ".join(f"{s} {v:.3f}" for s, v in ratios.items()) + _smoke(speed),
+                         _yes(max(ratios.values()) <= 1.15), "operator_speed.json",
+                         "from the fit's own work on a free field: "
+                         + ", ".join(f"{s} {v:.3f}" for s, v in work.items())))
+
+    # ---- samples
+    t = "Samples: Sobol and shared stencils reach iid k = 256 accuracy (mean angle within 3%) at k <= 64"
+    if samples is None:
+        rows.append(_row(t, NOT_RUN, NOT_RUN, "samples.json"))
+        rows.append(_row("Accuracy-versus-k curve as a plot", NOT_RUN, NOT_RUN, "samples.png"))
+    else:
+        per = samples["analysis"]["per_sampler"]
+        ks = {s: per.get(s, {}).get("k_min") for s in ("sobol", "shared")}
+        measured = ", ".join(f"{s} k = {k if k else 'none <= 256'}" for s, k in ks.items())
+        ok = all(k is not None and k <= 64 for k in ks.values())
+        meta = samples["meta"]
+        note = (f"iid k = 256: {samples['analysis']['reference_ang_deg']:.4f} deg; {meta['points']} points, "
+                f"{len(meta['seeds'])} seed(s), k in {meta['ks']}")
+        rows.append(_row(t, measured + _smoke(samples), _yes(ok), "samples.json", note))
+        plot = meta.get("plot", "samples.png")
+        rows.append(_row("Accuracy-versus-k curve as a plot", f"`{Path(plot).name}`" + _smoke(samples),
+                         _yes((results / Path(plot).name).is_file() or Path(plot).is_file()), "samples.png"))
+
+    # ---- end to end
+    t = "End to end: `hnf train` (defaults) + `hnf normals --n 65536` + `hnf evaluate` on the bunny, wall time"
+    if e2e is None:
+        rows.append(_row(t, NOT_RUN, NOT_RUN, "end_to_end.json"))
+    else:
+        steps = e2e["steps"]
+        parts = " + ".join(f"{s['name']} {s['wall_seconds']:.0f} s" for s in steps)
+        trained = e2e.get("training_from_checkpoint")
+        if trained:
+            parts = f"(train {trained['seconds']:.0f} s from the checkpoint) + " + parts
+        biggest = []
+        for s in steps:
+            br = {k: v for k, v in (s.get("breakdown") or {}).items() if k != "other"}
+            if br:
+                k, v = max(br.items(), key=lambda kv: kv[1])
+                biggest.append(f"{s['name']}: {k} {100 * v / s['wall_seconds']:.0f}%")
+        rows.append(_row(t, f"{parts} = {e2e['total_wall_seconds']:.0f} s" + _smoke(e2e), "reported",
+                         "end_to_end.json", "largest share: " + "; ".join(biggest) if biggest else ""))
+
+    # ---- memory
+    t1 = "Memory: peak RSS stays under `--max-memory` (per-chunk working memory vs the budget)"
+    t2 = "Memory: peak RSS the same within 20% for 2^14 and 2^22 queries"
+    if memory is None:
+        rows.append(_row(t1, NOT_RUN, NOT_RUN, "memory.json"))
+        rows.append(_row(t2, NOT_RUN, NOT_RUN, "memory.json"))
+    else:
+        a, runs = memory["analysis"], memory["runs"]
+        worst = max(runs, key=lambda r: r["working_mb"] / r["budget_mb"])
+        rows.append(_row(t1, f"working memory at most {worst['working_mb']:.0f} MB of a {worst['budget_mb']:g} MB "
+                         f"budget (2^{worst['n'].bit_length() - 1} queries); whole-process peaks "
+                         + ", ".join(f"{r['peak_mb']:.0f} MB" for r in runs) + _smoke(memory),
+                         _yes(a["all_under_budget"]), "memory.json",
+                         f"operator {memory['meta']['operator_label']}; budgets "
+                         + ", ".join(sorted({f"{r['budget_mb']:g} MB" for r in runs}))))
+        sizes = f"2^{a['small_n'].bit_length() - 1} vs 2^{a['large_n'].bit_length() - 1}"
+        rows.append(_row(t2, f"{a['peak_ratio']:.3f} ({sizes}, whole process)" + _smoke(memory),
+                         _yes(a["same_within_tolerance"]), "memory.json",
+                         f"{a['peak_ratio_without_io']:.3f} without the N-proportional input points and output "
+                         "gradients (12 bytes per query each)"))
+
+    # ---- GPU
+    rows.append(_row("GPU: everything runs with `--device cuda`, measured by one short script where a GPU is lent",
+                     NOT_RUN, NOT_RUN, "-", gpu_note))
+    return rows
+
+
+def input_rows(inp: dict[str, dict | None]) -> list[dict]:
+    rows = []
+    for key, (name, producer) in INPUTS.items():
+        data = inp.get(key)
+        if data is None:
+            rows.append({"file": name, "producer": producer, "date": NOT_RUN, "threads": "-", "quick": False})
+            continue
+        meta = data.get("meta", {})
+        rows.append({"file": name, "producer": producer, "date": meta.get("date", "?"),
+                     "threads": meta.get("threads", "?"), "quick": bool(meta.get("quick"))})
+    return rows
+
+
+def build(results: Path = RESULTS, *, quick: bool = False, gpu_note: str = GPU_NOTE) -> dict:
+    inp = load_inputs(results)
+    targets = target_rows(inp, gpu_note, results)
+    return {"meta": {"date": time.strftime("%Y-%m-%d %H:%M"), "results": str(results), "quick": quick},
+            "targets": targets, "inputs": input_rows(inp),
+            "counts": {m: sum(r["met"] == m for r in targets) for m in ("yes", "NO", NOT_RUN, "reported")}}
+
+
+def _cell(text: str) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def markdown(report: dict, results: Path = RESULTS) -> str:
+    meta, c = report["meta"], report["counts"]
+    lines = ["# Performance report (`make bench`)", "",
+             f"Assembled {meta['date']} from `{meta['results']}`."
+             + (" **SMOKE RUN (BENCH_QUICK=1): tiny sizes and single repeats; the figures are not measurements.**"
+                if meta["quick"] else ""),
+             "Ratios are ours / reference, measured interleaved in one process (the machine is shared and noisy); "
+             "read them, not the absolute seconds.", "",
+             f"Targets met: {c['yes']}, missed: {c['NO']}, not run: {c[NOT_RUN]}, reported without a numeric "
+             f"target: {c['reported']}.", "",
+             "| # | target | measured | met? | notes |", "|---|---|---|---|---|"]
+    for i, r in enumerate(report["targets"], 1):
+        met = f"**{r['met']}**" if r["met"] == "NO" else r["met"]
+        lines.append(f"| {i} | {_cell(r['target'])} | {_cell(r['measured'])} | {met} | {_cell(r['note'])} |")
+    lines += ["", "Inputs:", "", "| file | made by | date | torch threads | smoke |", "|---|---|---|---|---|"]
+    for r in report["inputs"]:
+        lines.append(f"| {r['file']} | {r['producer']} | {r['date']} | {r['threads']} | "
+                     f"{'yes' if r['quick'] else '-'} |")
+    for title, key in DETAILS:
+        md = results / f"{INPUTS[key][0][:-5]}.md"
+        lines += ["", f"## {title}", ""]
+        lines.append(md.read_text().rstrip() if md.is_file() else f"{NOT_RUN} (no `{md.name}`)")
+        if key == "samples" and (results / "samples.png").is_file():
+            lines += ["", "![mean angle error against k](samples.png)"]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument("--quick", action="store_true", help="label the report as a smoke run")
+    parser.add_argument("--gpu-note", default=GPU_NOTE, help="text of the GPU row")
+    args = parser.parse_args(argv)
+    report = build(args.results, quick=args.quick, gpu_note=args.gpu_note)
+    text = markdown(report, args.results)
+    args.results.mkdir(parents=True, exist_ok=True)
+    (args.results / "bench.json").write_text(json.dumps(report, indent=2))
+    (args.results / "bench.md").write_text(text)
+    print(text.split("\nInputs:")[0])
+
+
+if __name__ == "__main__":
+    main()

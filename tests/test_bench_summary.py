@@ -1,0 +1,118 @@
+"""benchmarks/summary.py assembles the `make bench` report from synthetic result files (no timings)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+SUMMARY = Path(__file__).resolve().parents[1] / "benchmarks" / "summary.py"
+
+
+@pytest.fixture(scope="module")
+def summary():
+    spec = importlib.util.spec_from_file_location("bench_summary", SUMMARY)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _versus(speedup: float, holds: bool, metric: str) -> dict:
+    return {"names": {"reference": "reference iid k=256", "hnf_iid": "hnf iid k=256", "hnf_fast": "hnf sobol k=64"},
+            "speedup": speedup, "field_speedup": 2.0, "sample_speedup": speedup / 2, "claim_holds_accuracy": holds,
+            f"reference_{metric}": 0.85, f"chosen_{metric}": 0.84, "queries": 4096}
+
+
+def _write(results: Path) -> None:
+    results.mkdir(parents=True, exist_ok=True)
+    ngp = {"arch": "ngp", "points": 16384, "eval_ratio": 1.5, "steps_per_s": 12.0, "ref_steps_per_s": 3.0,
+           "step_ratio": 4.0, "ft_steps_per_s": 3.0, "ref_ft_steps_per_s": 2.0, "ft_ratio": 1.5}
+    (results / "fields.json").write_text(json.dumps({"meta": {"date": "d", "threads": 2}, "rows": [ngp]}))
+    speed = {"meta": {"date": "d", "threads": 2},
+             "fit_overhead": {"rows": [{"sampler": "iid", "ratio": 1.10, "ratio_from_overhead": 1.02},
+                                       {"sampler": "shared", "ratio": 1.20, "ratio_from_overhead": 1.01}]},
+             "versus_reference": _versus(6.0, True, "ang_deg"),
+             "curvature_versus_reference": _versus(6.0, False, "rre_mean")}
+    (results / "operator_speed.json").write_text(json.dumps(speed))
+    samples = {"meta": {"date": "d", "threads": 2, "points": 8192, "seeds": [0, 1, 2], "ks": [16, 64, 256],
+                        "plot": str(results / "samples.png")},
+               "analysis": {"reference_ang_deg": 0.85, "per_sampler": {"iid": {"k_min": 256},
+                                                                      "sobol": {"k_min": 64}, "shared": {"k_min": 64}}}}
+    (results / "samples.json").write_text(json.dumps(samples))
+    (results / "samples.png").write_bytes(b"\x89PNG")
+    runs = [{"n": 2**14, "budget_mb": 512, "working_mb": 200, "peak_mb": 500},
+            {"n": 2**22, "budget_mb": 512, "working_mb": 210, "peak_mb": 650}]
+    memory = {"meta": {"date": "d", "threads": 2, "operator_label": "polyfit shared k=16", "quick": True},
+              "runs": runs, "analysis": {"small_n": 2**14, "large_n": 2**22, "peak_ratio": 1.3,
+                                         "peak_ratio_without_io": 1.02, "same_within_tolerance": False,
+                                         "all_under_budget": True}}
+    (results / "memory.json").write_text(json.dumps(memory))
+    (results / "samples.md").write_text("SAMPLES DETAIL TABLE\n")
+
+
+def test_targets_from_synthetic_inputs(summary, tmp_path):
+    _write(tmp_path)
+    report = summary.build(tmp_path)
+    met = {r["target"].split(":")[0]: r["met"] for r in report["targets"]}
+    assert met["Training step, ngp, 2^14 points"] == "yes"
+    assert met["Fine-tuning (double-backward) step, ngp, 2^14 points"] == "NO"
+    assert met["Normals at the accuracy of the authors' set-up (reference field, iid k = 256, per-query least "
+               "squares)"] == "yes"
+    # fast enough but the accuracy criterion failed: not met
+    assert met["Mean curvature at the accuracy of the authors' set-up (reference field, iid k = 256, per-query "
+               "least squares)"] == "NO"
+    assert met["Polynomial fit within 1.15x of the k field evaluations it needs (k = 256)"] == "NO"
+    assert met["Samples"] == "yes"
+    assert met["Accuracy-versus-k curve as a plot"] == "yes"
+    memory = [r for r in report["targets"] if r["source"] == "memory.json"]
+    assert [r["met"] for r in memory] == ["yes", "NO"]
+    assert all("[smoke run]" in r["measured"] for r in memory)
+    assert "1.02" in memory[1]["note"]
+
+
+def test_missing_inputs_are_not_run(summary, tmp_path):
+    _write(tmp_path)
+    report = summary.build(tmp_path)
+    e2e = next(r for r in report["targets"] if r["source"] == "end_to_end.json")
+    assert e2e["measured"] == e2e["met"] == "not run"
+    gpu = report["targets"][-1]
+    assert gpu["met"] == "not run" and "no GPU" in gpu["note"]
+    inputs = {r["file"]: r["date"] for r in report["inputs"]}
+    assert inputs["end_to_end.json"] == inputs["operator_accuracy.json"] == "not run"
+    assert inputs["fields.json"] == "d"
+
+
+def test_empty_results_folder(summary, tmp_path):
+    report = summary.build(tmp_path)
+    assert {r["met"] for r in report["targets"]} == {"not run"}
+    assert report["counts"]["not run"] == len(report["targets"])
+
+
+def test_end_to_end_row_and_markdown(summary, tmp_path):
+    _write(tmp_path)
+    e2e = {"meta": {"date": "d", "quick": False}, "total_wall_seconds": 300.0,
+           "steps": [{"name": "train", "wall_seconds": 160.0, "breakdown": {"training steps": 140.0, "other": 20.0}},
+                     {"name": "normals", "wall_seconds": 40.0, "breakdown": {"normal operator": 30.0}},
+                     {"name": "evaluate", "wall_seconds": 100.0}]}
+    (tmp_path / "end_to_end.json").write_text(json.dumps(e2e))
+    report = summary.build(tmp_path, quick=True)
+    row = next(r for r in report["targets"] if r["source"] == "end_to_end.json")
+    assert row["met"] == "reported"
+    assert "train 160 s + normals 40 s + evaluate 100 s = 300 s" in row["measured"]
+    assert "training steps 88%" in row["note"]
+    text = summary.markdown(report, tmp_path)
+    assert "SMOKE RUN" in text
+    assert "| # | target | measured | met? | notes |" in text
+    assert "SAMPLES DETAIL TABLE" in text
+    assert "not run (no `end_to_end.md`)" in text
+
+
+def test_main_writes_both_files(summary, tmp_path, capsys):
+    _write(tmp_path)
+    summary.main(["--results", str(tmp_path)])
+    data = json.loads((tmp_path / "bench.json").read_text())
+    assert len(data["targets"]) == 11
+    assert (tmp_path / "bench.md").read_text().startswith("# Performance report")
+    assert "Targets met" in capsys.readouterr().out
