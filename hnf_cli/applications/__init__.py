@@ -1,0 +1,2 @@
+"""Applications of the operators beyond surface normals: the reusable cores of the
+examples under ``examples/``."""
