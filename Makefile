@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 RUNS   ?= runs
 MESHES ?= ../shared/meshes
 
-.PHONY: setup demo test lint bench bench-fields bench-operators table1 clean
+.PHONY: setup demo test lint bench bench-fields bench-operators render table1 table2 image-gradients collisions advection clean
 
 ## setup: create .venv with the CPU build of torch 2.13.0 and hnf (editable) + test tools
 setup:
@@ -27,20 +27,89 @@ test:
 lint:
 	$(BIN)/ruff check hnf_cli tests benchmarks examples
 
-## bench: speed measurements (results under benchmarks/results/); bench-operators needs
-## a bunny checkpoint (make runs/bunny.ckpt) and ../shared/meshes
-bench: bench-fields
+## bench: the performance report of issue 6, one part after the other (do not use -j: the
+## parts time themselves), then $(BENCH_RESULTS)/bench.{md,json} (target | measured | met?).
+## Each part is a target too; all but bench-fields need ../shared/meshes and the bunny field
+## $(RUNS)/bunny.ckpt (trained when missing, never retrained when the mesh looks newer).
+##   make bench                    full report in benchmarks/results/ (about an hour, idle 2-core CPU)
+##   make bench BENCH_QUICK=1      smoke run in benchmarks/results/quick/: tiny sizes, single repeats
+##   make bench BENCH_THREADS=1    OMP_NUM_THREADS=1 for every part (steadier on a busy CPU)
+BENCH_QUICK   ?=
+BENCH_THREADS ?=
+BENCH_PY      := $(if $(BENCH_THREADS),OMP_NUM_THREADS=$(BENCH_THREADS) ,)$(BIN)/python
+BENCH_CKPT    := $(RUNS)/bunny.ckpt
+BENCH_CKPT_DEP := $(if $(wildcard $(BENCH_CKPT)),,$(BENCH_CKPT))
+BENCH_MESH    := $(MESHES)/bunny.obj
+ifeq ($(BENCH_QUICK),1)
+BENCH_RESULTS       := benchmarks/results/quick
+# bench_fields.py always writes benchmarks/results/fields.*: pointed elsewhere so a smoke
+# run leaves the measured figures alone
+BENCH_FIELDS        := $(BENCH_PY) -c 'import sys; from pathlib import Path; sys.path.insert(0, "benchmarks"); \
+  import bench_fields as b; b.RESULTS = Path("$(BENCH_RESULTS)"); sys.argv = ["bench_fields.py", "--repeats", "1"]; \
+  b.main()'
+BENCH_ACCURACY_OPTS := --points 1024
+BENCH_SPEED_OPTS    := --quick --queries 2048 --repeats 1 --parts a,b,d
+BENCH_SAMPLES_OPTS  := --quick
+BENCH_MEMORY_OPTS   := --quick
+BENCH_E2E_OPTS      := --quick --checkpoint $(BENCH_CKPT) --workdir $(RUNS)/bench-e2e-quick
+BENCH_E2E_DEP       := $(BENCH_CKPT_DEP)
+BENCH_SUMMARY_OPTS  := --quick
+else
+BENCH_RESULTS       := benchmarks/results
+BENCH_FIELDS        := $(BENCH_PY) benchmarks/bench_fields.py
+BENCH_ACCURACY_OPTS :=
+BENCH_SPEED_OPTS    :=
+BENCH_SAMPLES_OPTS  :=
+BENCH_MEMORY_OPTS   :=
+BENCH_E2E_OPTS      := --workdir $(RUNS)/bench-e2e
+BENCH_E2E_DEP       :=
+BENCH_SUMMARY_OPTS  :=
+endif
+
+.PHONY: bench-samples bench-memory bench-end-to-end bench-summary
+
+bench: bench-fields bench-operators bench-samples bench-memory bench-end-to-end
+	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)
 
 bench-fields:
-	$(BIN)/python benchmarks/bench_fields.py
+	@mkdir -p $(BENCH_RESULTS)
+	$(BENCH_FIELDS)
 
-bench-operators: $(RUNS)/bunny.ckpt
-	$(BIN)/python benchmarks/operator_accuracy.py --checkpoint $(RUNS)/bunny.ckpt --mesh $(MESHES)/bunny.obj
-	$(BIN)/python benchmarks/operator_speed.py --checkpoint $(RUNS)/bunny.ckpt --mesh $(MESHES)/bunny.obj
+bench-operators: $(BENCH_CKPT_DEP)
+	$(BENCH_PY) benchmarks/operator_accuracy.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) \
+	  --out $(BENCH_RESULTS)/operator_accuracy $(BENCH_ACCURACY_OPTS)
+	$(BENCH_PY) benchmarks/operator_speed.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) \
+	  --out $(BENCH_RESULTS)/operator_speed $(BENCH_SPEED_OPTS)
+
+bench-samples: $(BENCH_CKPT_DEP)
+	$(BENCH_PY) benchmarks/bench_samples.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) \
+	  --out $(BENCH_RESULTS)/samples $(BENCH_SAMPLES_OPTS)
+
+bench-memory: $(BENCH_CKPT_DEP)
+	$(BENCH_PY) benchmarks/bench_memory.py --checkpoint $(BENCH_CKPT) --out $(BENCH_RESULTS)/memory $(BENCH_MEMORY_OPTS)
+
+# the full run trains its own field with `hnf train` defaults (the figure includes training)
+bench-end-to-end: $(BENCH_E2E_DEP)
+	$(BENCH_PY) benchmarks/bench_end_to_end.py --mesh $(BENCH_MESH) --out $(BENCH_RESULTS)/end_to_end $(BENCH_E2E_OPTS)
+
+bench-summary:
+	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)
 
 $(RUNS)/bunny.ckpt: $(MESHES)/bunny.obj
 	@mkdir -p $(RUNS)
 	$(BIN)/hnf train $< -o $@ --force
+
+## render: sphere-traced pictures of the bunny field with AD, FD and polynomial-fit normals
+##   beside the mesh itself, with per-pixel angle-error panels (trains $(RUNS)/bunny.ckpt if missing)
+##   make render                                              512x512 to runs/render-bunny.png
+##   make render RENDER_RES=256 RENDER_OUT=docs/render-bunny.png   the README's picture
+RENDER_RES ?= 512
+RENDER_OUT ?= $(RUNS)/render-bunny.png
+# the checkpoint is a prerequisite only when missing: ../shared is laid anew each session,
+# so its newer mesh would otherwise retrain an existing field
+render: $(if $(wildcard $(RUNS)/bunny.ckpt),,$(RUNS)/bunny.ckpt)
+	HNF="$(HNF)" PYTHON=$(BIN)/python REPORT=$(RUNS)/render-bunny-$(RENDER_RES).json bash examples/render_bunny.sh \
+	  $(RUNS)/bunny.ckpt $(MESHES)/bunny.obj $(RENDER_OUT) $(RENDER_RES)
 
 ## table1: the paper's Table 1 on every mesh in $(MESHES) (trains what is missing)
 ##   make table1 MESHES=../shared/meshes ARCH=ngp        light settings (about an hour on 2 CPU cores)
@@ -72,9 +141,9 @@ table1: $(T1)/table1.md
 $(T1)/table1.md: $(SHAPES:%=$(T1)/%.eval.json)
 	$(BIN)/python -m hnf_cli.evaluation.tables table1 $@ $^
 
-$(T1)/%.ckpt: $(MESHES)/%.obj
+$(T1)/%.ckpt: | $(MESHES)/%.obj
 	@mkdir -p $(T1)
-	$(HNF) train $< -o $@ --arch $(ARCH) $(TRAIN_OPTS) --force --quiet --json > $(T1)/$*.train.json
+	$(HNF) train $| -o $@ --arch $(ARCH) $(TRAIN_OPTS) --force --quiet --json > $(T1)/$*.train.json
 
 $(T1)/%.eval.json: $(T1)/%.ckpt
 	set -e; m=$(MESHES)/$*.obj; p=$(T1)/$*; \
@@ -87,6 +156,91 @@ $(T1)/%.eval.json: $(T1)/%.ckpt
 	$(HNF) evaluate $< --mesh $$m --sigma $$s --h $$h --gad-sigma $$g --sfd-h $$sh --curvature-sigma $$cs \
 	  --curvature-h $$ch $(EVAL_OPTS) -o $@.tmp.json --force --quiet > /dev/null; \
 	mv $@.tmp.json $@; mv $@.tmp.md $(T1)/$*.eval.md
+
+## table2: the paper's Table 2 (effect of fine-tuning) on TABLE2_SHAPES: per shape the
+## pre-trained field, two baselines trained from scratch (eikonal, FD-eikonal, weight
+## 1e-3), FD and polynomial-fit fine-tuning of the pre-trained field; each model's AD
+## normals and marching-cubes surface by hnf evaluate, plus an accuracy-vs-time plot
+##   make table2                      light settings (one member per fine-tuning)
+##   make table2 FULL=1               the paper's ensembles and 4000 steps (hours here)
+TABLE2_SHAPES ?= bunny cow hand homer
+T2      := $(RUNS)/table2-$(ARCH)$(if $(FULL),-full,)
+T2_VARIANTS := pre eikonal fd-eikonal ft-fd ft-polyfit
+ifeq ($(FULL),1)
+FT_POLY_OPTS := --steps 4000 --sigmas 1e-3,6e-3 --pool-size 262144 --k 256
+FT_FD_OPTS   := --steps 4000 --hs 0.0625,0.03125,0.015625,0.0078125,0.00390625 --pool-size 262144
+T2_EVAL_OPTS := --eval-points 262144 --mc-resolution 256
+else
+FT_POLY_OPTS := --steps 400 --sigma 1e-2
+FT_FD_OPTS   := --steps 400 --hs 0.015625
+T2_EVAL_OPTS := --eval-points 8192 --mc-resolution 128
+endif
+
+table2: $(T2)/table2.md
+
+# trained fields depend on their mesh order-only: ../shared is laid anew each session and
+# its fresh timestamps must not retrain existing fields
+
+.PRECIOUS: $(T2)/%.ckpt
+
+$(T2)/table2.md: $(foreach s,$(TABLE2_SHAPES),$(T2_VARIANTS:%=$(T2)/$(s).%.eval.json))
+	$(BIN)/python -m hnf_cli.evaluation.tables table2 $@ $(T2) $(TABLE2_SHAPES)
+
+$(T2)/%.pre.ckpt: | $(MESHES)/%.obj
+	@mkdir -p $(T2)
+	$(HNF) train $| -o $@ --arch $(ARCH) $(TRAIN_OPTS) --force --quiet --json > $(T2)/$*.pre.run.json
+
+$(T2)/%.eikonal.ckpt: | $(MESHES)/%.obj
+	@mkdir -p $(T2)
+	$(HNF) train $| -o $@ --arch $(ARCH) $(TRAIN_OPTS) --eikonal 1e-3 --force --quiet --json \
+	  > $(T2)/$*.eikonal.run.json
+
+$(T2)/%.fd-eikonal.ckpt: | $(MESHES)/%.obj
+	@mkdir -p $(T2)
+	$(HNF) train $| -o $@ --arch $(ARCH) $(TRAIN_OPTS) --fd-eikonal 1e-3 --fd-h 0.015625 --force --quiet --json \
+	  > $(T2)/$*.fd-eikonal.run.json
+
+# fine-tuning judges its members (and draws its curve) on ground-truth points of seed 1,
+# disjoint from the evaluation's seed-0 points
+$(T2)/%.ft-polyfit.ckpt: $(T2)/%.pre.ckpt
+	$(HNF) finetune $< -o $@ --target polyfit $(FT_POLY_OPTS) --mesh $(MESHES)/$*.obj --eval-points 4096 \
+	  --seed 1 --plot $(T2)/$*.ft-polyfit.png --force --quiet --json > $(T2)/$*.ft-polyfit.run.json
+
+$(T2)/%.ft-fd.ckpt: $(T2)/%.pre.ckpt
+	$(HNF) finetune $< -o $@ --target fd $(FT_FD_OPTS) --mesh $(MESHES)/$*.obj --eval-points 4096 \
+	  --seed 1 --plot $(T2)/$*.ft-fd.png --force --quiet --json > $(T2)/$*.ft-fd.run.json
+
+$(T2)/%.eval.json: $(T2)/%.ckpt
+	$(HNF) evaluate $< --mesh $(MESHES)/$(firstword $(subst ., ,$*)).obj --methods ad --curvature-methods '' \
+	  $(T2_EVAL_OPTS) -o $@.tmp.json --force --quiet > /dev/null
+	mv $@.tmp.json $@; mv $@.tmp.md $(T2)/$*.eval.md
+
+## image-gradients: the paper's appendix B.2 on a photograph bundled with scikit-image:
+##   fit a 2D hash-grid field, compare AD / FD / polynomial-fit / fine-tuned AD gradients
+##   with the Sobel gradient; figure and metrics.json in $(RUNS)/image-gradients
+##   (8-10 minutes on 2 busy CPU cores; IMAGE=astronaut-grey for another image, THREADS=1)
+IMAGE ?= camera
+image-gradients:
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python examples/image_gradients.py --image $(IMAGE) \
+	  --out $(RUNS)/image-gradients
+
+## collisions: the paper's section 5.2: a hash-grid SDF of a sphere, 2^18 random head-on
+##   elastic collisions of two copies, impulse along the AD or the polynomial-fit contact
+##   normal; mean rebound error, trajectories and histogram in $(RUNS)/collisions
+##   (8 minutes on the shared 2-core CPU; COLLISION_OPTS="--trials 1000000" for the paper's count)
+COLLISION_OPTS ?=
+collisions:
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python examples/collisions.py --out $(RUNS)/collisions \
+	  $(COLLISION_OPTS)
+
+## advection: the paper's section 5.3: a Gaussian pulse advected by a 2D dense-grid field
+##   refitted every step (forward Euler, dt 0.05, 100 steps), grad u by AD or the polynomial
+##   fit, against the analytic solution and an upwind grid solver; MSE-vs-time plot and
+##   snapshots in $(RUNS)/advection (12 minutes on the shared 2-core CPU; ADVECTION_OPTS=--quick)
+ADVECTION_OPTS ?=
+advection:
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python examples/advection.py --out $(RUNS)/advection \
+	  $(ADVECTION_OPTS)
 
 clean:
 	rm -rf $(RUNS) benchmarks/results .pytest_cache
