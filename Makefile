@@ -181,7 +181,9 @@ table2: $(T2)/table2.md
 # trained fields depend on their mesh order-only: ../shared is laid anew each session and
 # its fresh timestamps must not retrain existing fields
 
-.PRECIOUS: $(T2)/%.ckpt
+# keep every trained field: each pattern must be listed as its rule spells it, else make
+# deletes the checkpoints as intermediate files once the evaluations exist
+.PRECIOUS: $(T2)/%.pre.ckpt $(T2)/%.eikonal.ckpt $(T2)/%.fd-eikonal.ckpt $(T2)/%.ft-polyfit.ckpt $(T2)/%.ft-fd.ckpt
 
 $(T2)/table2.md: $(foreach s,$(TABLE2_SHAPES),$(T2_VARIANTS:%=$(T2)/$(s).%.eval.json))
 	$(BIN)/python -m hnf_cli.evaluation.tables table2 $@ $(T2) $(TABLE2_SHAPES)

@@ -419,7 +419,10 @@ def finetune(
     hs: Annotated[Optional[str], typer.Option("--hs", help="FD target steps, comma-separated (the paper: "
                                               "2/2^i, 5 <= i <= 9).")] = None,
     steps: Annotated[int, typer.Option("--steps", help="Adam steps per member (the paper: 4000).")] = 400,
-    lr: Annotated[float, typer.Option("--lr", help="Constant Adam learning rate.")] = 2e-3,
+    lr: Annotated[float, typer.Option("--lr", help="Adam learning rate (the paper: 2e-3, constant).")] = 2e-3,
+    lr_final: Annotated[Optional[float], typer.Option("--lr-final", help="Decay the learning rate exponentially "
+                                                      "to this value at the last step (default: constant).")]
+    = None,
     lam: Annotated[float, typer.Option("--lambda", help="Weight of the gradient-matching term (the paper: 1; "
                                        "0.01 measured better here, see README).")] = 0.01,
     batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 4096,
@@ -466,8 +469,9 @@ def finetune(
     member_hs = floats(hs, "--hs") if hs else (2 / 128,)
     started = time.perf_counter()
     check_seed(seed)
-    config = FinetuneConfig(sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr, lam=lam,
-                            batch=batch, pool_size=pool_size, k=k, sampler=sampler, seed=seed).validated()
+    config = FinetuneConfig(sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
+                            lr_final=lr_final, lam=lam, batch=batch, pool_size=pool_size, k=k, sampler=sampler,
+                            seed=seed).validated()
     check_output_path(output, force)
     if plot is not None:
         check_output_path(plot, force)

@@ -214,7 +214,8 @@ def test_finetune_pool_mix_and_targets(sphere_m):
     dict(sigmas=()), dict(sigmas=(1e-2, -1.0)), dict(sigmas=(float("nan"),)), dict(target="ad"),
     dict(target="fd", hs=(0.0,)), dict(steps=0), dict(lr=0.0), dict(lr=float("inf")), dict(lam=-1.0),
     dict(batch=0), dict(pool_size=-3), dict(k=4), dict(sampler="halton"), dict(holdout=0),
-    dict(judge_sigma=0.0), dict(eval_every=0), dict(steps=2.5),
+    dict(judge_sigma=0.0), dict(eval_every=0), dict(steps=2.5), dict(lr_final=0.0), dict(lr_final=float("nan")),
+    dict(sigmas=(2.0,)),
 ])
 def test_bad_finetune_config(overrides):
     with pytest.raises(HnfUsageError):

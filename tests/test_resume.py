@@ -76,7 +76,8 @@ def test_finetune_resume_mid_second_member(tmp_path):
     train_sdf(base, shape_pool(SPHERE, 2**14, 256, seed=0), TrainConfig(steps=200, batch=1024, pool_size=2**14,
                                                                         holdout=256))
     base.eval()
-    config = FinetuneConfig(sigmas=(5e-2, 3e-2), steps=12, pool_size=2**11, holdout=128, batch=256, k=16)
+    config = FinetuneConfig(sigmas=(5e-2, 3e-2), steps=12, pool_size=2**11, holdout=128, batch=256, k=16,
+                            lr_final=2e-4)  # the decay's scheduler state must come back too
     full = finetune(base, config)
 
     state = tmp_path / "t.ckpt.resume"

@@ -236,7 +236,11 @@ def plot_table2_curves(runs: dict[str, dict[str, dict[str, Any] | None]],
 
 
 def _load_json(path: Path) -> dict[str, Any] | None:
-    return json.loads(path.read_text()) if path.exists() else None
+    """A report, or None when it is absent or not (yet) valid JSON (a job still running)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def table2_main(out: Path, directory: Path, shapes: list[str]) -> int:

@@ -91,7 +91,10 @@ class FinetuneConfig:
     steps: int = 400
     """Adam steps per member (the paper: 4000 on a GPU)."""
     lr: float = 2e-3
-    """Constant Adam learning rate."""
+    """Adam learning rate (the paper's, constant)."""
+    lr_final: float | None = None
+    """Learning rate at the last step, reached by exponential decay from ``lr``
+    (None: constant ``lr``, as the paper)."""
     lam: float = 0.01
     """Weight of the gradient-matching term against the consistency term. The paper
     used 1; on the bunny (lr 2e-3, 250 steps) 1 left the surface shifted by 8e-3
@@ -151,6 +154,9 @@ class FinetuneConfig:
             _positive_int(getattr(self, name), name)
         if self.eval_every is not None:
             _positive_int(self.eval_every, "eval_every")
+        if self.lr_final is not None and not (isinstance(self.lr_final, (int, float))
+                                              and math.isfinite(self.lr_final) and self.lr_final > 0):
+            raise HnfUsageError(f"--lr-final must be a positive number, got {self.lr_final!r}")
         for name in ("lr", "lam"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -501,6 +507,8 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
     targets_seconds = time.perf_counter() - clock
     model = copy.deepcopy(frozen).requires_grad_(True).train()
     optimizer = make_adam(list(model.parameters()), config.lr, device)
+    decay = 1.0 if config.lr_final is None else (config.lr_final / config.lr) ** (1.0 / max(config.steps - 1, 1))
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     curve: list[tuple[float, int, float]] = [(targets_seconds, 0, curve_start)]
     value_terms: list[float] = []
@@ -512,6 +520,7 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
     if resume is not None:
         model.load_state_dict(resume["model"])
         optimizer.load_state_dict(resume["optimizer"])
+        scheduler.load_state_dict(resume["scheduler"])
         generator.set_state(resume["generator"])
         curve = [tuple(c) for c in resume["curve"]]
         value_terms, gradient_terms, totals = resume["value_terms"], resume["gradient_terms"], resume["totals"]
@@ -528,6 +537,7 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
+        scheduler.step()
         t, v, g = float(total.detach()), float(v_term.detach()), float(g_term.detach())
         train_seconds += time.perf_counter() - tick
         totals.append(t)
@@ -545,6 +555,7 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
             curve.append((targets_seconds + train_seconds, step, err))
         if save is not None and save_every > 0 and step % save_every == 0 and step < config.steps:
             save({"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                  "scheduler": scheduler.state_dict(),
                   "generator": generator.get_state(), "curve": [list(c) for c in curve],
                   "value_terms": value_terms, "gradient_terms": gradient_terms, "totals": totals,
                   "train_seconds": train_seconds})
