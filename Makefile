@@ -20,9 +20,10 @@ setup:
 demo:
 	HNF=$(BIN)/hnf bash examples/quickstart.sh $(RUNS)/quickstart
 
-## test: the whole test suite (what CI runs)
+## test: the whole test suite (what CI runs); one thread per process: the tests' fields are
+## tiny, and two threads on a busy 2-core machine oversubscribe it (measured 5x slower)
 test:
-	$(BIN)/python -m pytest -q
+	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(BIN)/python -m pytest -q
 
 lint:
 	$(BIN)/ruff check hnf_cli tests benchmarks examples

@@ -74,6 +74,14 @@ def install(mode: str, marker: Path) -> None:
         setattr(os, name, wrapped)
 
 
+def interruptible() -> None:
+    """Let SIGINT raise KeyboardInterrupt here even when the test run itself was started
+    in the background of a script (which makes every child inherit SIGINT as ignored)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def run(mode: str, marker: str, argv: list[str], stdout: str, stderr: str, env: dict[str, str]) -> None:
     """Child entry point: redirect output to files, patch, run ``hnf argv``, exit with its code."""
     os.environ.update(env)
@@ -82,6 +90,7 @@ def run(mode: str, marker: str, argv: list[str], stdout: str, stderr: str, env: 
         os.dup2(handle, fd)
         os.close(handle)
     os.chdir(env.get("HNF_TEST_CWD", os.getcwd()))
+    interruptible()
     install(mode, Path(marker))
     from hnf_cli.cli import main
 
@@ -92,6 +101,7 @@ def run(mode: str, marker: str, argv: list[str], stdout: str, stderr: str, env: 
 
 
 if __name__ == "__main__":
+    interruptible()
     install(sys.argv[1], Path(sys.argv[2]))
     from hnf_cli.cli import main
 

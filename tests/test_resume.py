@@ -118,8 +118,10 @@ def _hnf(*args: str) -> list[str]:
 def test_cli_train_interrupted_then_resumed(tmp_path, capsys):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     out = tmp_path / "b.ckpt"
+    # SIG_DFL in the child: a test run started in a script's background inherits SIGINT ignored
     proc = subprocess.Popen(_hnf(*TRAIN, "-o", str(out)), env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not (tmp_path / "b.ckpt.resume").exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
