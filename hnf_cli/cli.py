@@ -423,6 +423,9 @@ def finetune(
     lr_final: Annotated[Optional[float], typer.Option("--lr-final", help="Decay the learning rate exponentially "
                                                       "to this value at the last step (default: constant).")]
     = None,
+    fresh_consistency: Annotated[float, typer.Option("--fresh-consistency", help="Std of fresh points near the "
+                                                     "batch for an extra |F - M|^2 term (0: the paper's loss).")]
+    = 0.0,
     lam: Annotated[float, typer.Option("--lambda", help="Weight of the gradient-matching term (the paper: 1; "
                                        "0.01 measured better here, see README).")] = 0.01,
     batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 4096,
@@ -470,7 +473,8 @@ def finetune(
     started = time.perf_counter()
     check_seed(seed)
     config = FinetuneConfig(sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
-                            lr_final=lr_final, lam=lam, batch=batch, pool_size=pool_size, k=k, sampler=sampler,
+                            lr_final=lr_final, lam=lam, fresh_consistency=fresh_consistency, batch=batch,
+                            pool_size=pool_size, k=k, sampler=sampler,
                             seed=seed).validated()
     check_output_path(output, force)
     if plot is not None:

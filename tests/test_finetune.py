@@ -143,6 +143,21 @@ def test_finetune_lowers_loss_and_ad_error_and_keeps_m(sphere_m, exact_reference
     json.dumps(result.to_dict(history=True))
 
 
+def test_fresh_consistency_term_runs_and_still_improves(sphere_m, exact_reference):
+    """The extra |F - M|^2 term on fresh points near the batch: M untouched, the AD normals
+    still improve, and the run differs from the plain loss (the term is really applied).
+    Whether it preserves the surface better is measured on real meshes (README), not
+    asserted on this tiny field (where it did not)."""
+    before = _state(sphere_m)
+    base = FinetuneConfig(sigmas=(3e-2,), steps=30, **FAST)
+    plain = finetune(sphere_m, base, reference=exact_reference)
+    fresh = finetune(sphere_m, FinetuneConfig(**{**base.__dict__, "fresh_consistency": 0.01}),
+                     reference=exact_reference)
+    _assert_same_state(before, _state(sphere_m))
+    assert fresh.error < fresh.pre_error
+    assert fresh.members[0].final_loss != plain.members[0].final_loss
+
+
 def test_ensemble_keeps_the_sensible_sigma(sphere_m, exact_reference):
     before = _state(sphere_m)
     cfg = FinetuneConfig(sigmas=(0.5, 3e-2), steps=40, **FAST)
@@ -215,7 +230,7 @@ def test_finetune_pool_mix_and_targets(sphere_m):
     dict(target="fd", hs=(0.0,)), dict(steps=0), dict(lr=0.0), dict(lr=float("inf")), dict(lam=-1.0),
     dict(batch=0), dict(pool_size=-3), dict(k=4), dict(sampler="halton"), dict(holdout=0),
     dict(judge_sigma=0.0), dict(eval_every=0), dict(steps=2.5), dict(lr_final=0.0), dict(lr_final=float("nan")),
-    dict(sigmas=(2.0,)),
+    dict(sigmas=(2.0,)), dict(fresh_consistency=-0.1), dict(fresh_consistency=float("inf")),
 ])
 def test_bad_finetune_config(overrides):
     with pytest.raises(HnfUsageError):

@@ -124,6 +124,11 @@ class FinetuneConfig:
     curve_points: int = 4096
     """Selection points used for the curve (the first ones); the final member error
     uses the whole selection set."""
+    fresh_consistency: float = 0.0
+    """Std (normalised units) of fresh points for an extra consistency term: each step,
+    the batch's pool points plus N(0, std^2) noise, with |F - M|^2 on them (M's values
+    by a plain forward pass). 0: off (the paper's loss). Hash collisions make a change
+    at the pool points move the field elsewhere; fresh points anchor the surface there."""
 
     @property
     def parameter(self) -> str:
@@ -154,6 +159,8 @@ class FinetuneConfig:
             _positive_int(getattr(self, name), name)
         if self.eval_every is not None:
             _positive_int(self.eval_every, "eval_every")
+        if not (math.isfinite(self.fresh_consistency) and 0 <= self.fresh_consistency <= 1):
+            raise HnfUsageError(f"--fresh-consistency must be in [0, 1], got {self.fresh_consistency!r}")
         if self.lr_final is not None and not (isinstance(self.lr_final, (int, float))
                                               and math.isfinite(self.lr_final) and self.lr_final > 0):
             raise HnfUsageError(f"--lr-final must be a positive number, got {self.lr_final!r}")
@@ -534,6 +541,12 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         tick = time.perf_counter()
         idx = torch.randint(len(pool), (config.batch,), generator=generator, device=device)
         total, v_term, g_term = gradient_matching_loss(model, pool[idx], values[idx], grads[idx], config.lam)
+        if config.fresh_consistency > 0:
+            noise = torch.randn(pool[idx].shape, generator=generator, device=device)
+            fresh = (pool[idx] + config.fresh_consistency * noise).clamp(-1, 1)
+            with torch.no_grad():
+                anchor = frozen(fresh).reshape(-1)
+            total = total + torch.mean((model(fresh).reshape(-1) - anchor) ** 2)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
