@@ -48,6 +48,9 @@ def test_finetune_writes_child_checkpoint(tmp_path, capsys, parent):
     (["--target", "magic"], "target"),
     (["--steps", "0"], "steps"),
     (["--lr", "-1"], "lr"),
+    (["--lr-final", "0"], "--lr-final"),
+    (["--fresh-consistency", "-1"], "--fresh-consistency"),
+    (["--save-every", "-1"], "--save-every"),
 ])
 def test_finetune_bad_options(tmp_path, capsys, parent, args, needle):
     out = tmp_path / "t.ckpt"

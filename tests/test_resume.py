@@ -21,7 +21,7 @@ from hnf_cli.geometry.shapes import Sphere
 from hnf_cli.training.finetune import FinetuneConfig, finetune
 from hnf_cli.training.resume import load_resume_state, save_resume_state
 from hnf_cli.training.train import TrainConfig, train_sdf
-from tests.conftest import run_cli
+from tests.conftest import assert_one_line_error, run_cli
 
 SPHERE = Sphere(0.5)
 
@@ -135,7 +135,7 @@ def test_cli_train_interrupted_then_resumed(tmp_path, capsys):
     code, _, err = run_cli([*TRAIN, "-o", tmp_path / "full.ckpt"], capsys)  # uninterrupted, in this process
     assert code == 0, err
     code, _, err = run_cli([*TRAIN, "-o", tmp_path / "none.ckpt", "--resume"], capsys)
-    assert code == 1 and "no resume state" in err
+    assert_one_line_error(code, err, 1, "no resume state", "without --resume")
     code, _, err = run_cli([*TRAIN, "-o", out, "--resume"], capsys)
     assert code == 0, err
     assert not (tmp_path / "b.ckpt.resume").exists()  # removed once the checkpoint is saved

@@ -540,10 +540,11 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
     for step in range(first_step, config.steps + 1):
         tick = time.perf_counter()
         idx = torch.randint(len(pool), (config.batch,), generator=generator, device=device)
-        total, v_term, g_term = gradient_matching_loss(model, pool[idx], values[idx], grads[idx], config.lam)
+        batch = pool[idx]
+        total, v_term, g_term = gradient_matching_loss(model, batch, values[idx], grads[idx], config.lam)
         if config.fresh_consistency > 0:
-            noise = torch.randn(pool[idx].shape, generator=generator, device=device)
-            fresh = (pool[idx] + config.fresh_consistency * noise).clamp(-1, 1)
+            noise = torch.randn(batch.shape, generator=generator, device=device)
+            fresh = (batch + config.fresh_consistency * noise).clamp(-1, 1)
             with torch.no_grad():
                 anchor = frozen(fresh).reshape(-1)
             total = total + torch.mean((model(fresh).reshape(-1) - anchor) ** 2)
