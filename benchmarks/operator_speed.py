@@ -62,6 +62,7 @@ from reference_field import ReferenceField  # noqa: E402
 from hnf_cli.evaluation.ground_truth import cached_mesh_ground_truth  # noqa: E402
 from hnf_cli.evaluation.metrics import curvature_metrics, normal_metrics  # noqa: E402
 from hnf_cli.fields.checkpoint import load_checkpoint  # noqa: E402
+from hnf_cli.fields.compiled import compile_field  # noqa: E402
 from hnf_cli.fields.config import FieldConfig  # noqa: E402
 from hnf_cli.fields.field import HybridField  # noqa: E402
 from hnf_cli.operators import curvature  # noqa: E402
@@ -163,37 +164,40 @@ def fit_overhead(field, pts: torch.Tensor, k: int, repeats: int, seed: int) -> d
 # --------------------------------------------------------------------------- (b)
 
 
-def versus_reference(field: HybridField, pts: torch.Tensor, normals: np.ndarray, repeats: int, seed: int) -> dict:
+def _race_at_reference_accuracy(field: HybridField, op, error, metric: str, repeats: int) -> dict:
+    """Shared body of (b) and (d).
+
+    ``op(f, k, sampler)`` runs the operator on field ``f``; ``error(out)`` scores its
+    output (lower is better) under the name ``metric``. Picks the smallest k in
+    :data:`K_CANDIDATES` (best fast sampler at that k) whose error is within
+    :data:`TOLERANCE` of hnf's iid k = 256, then times the reference field with iid
+    k = 256, hnf with iid k = 256 and hnf at the chosen k, alternately, ``repeats``
+    rounds.
+    """
     ref = ReferenceField(field.config).load_from(field).eval().requires_grad_(False)
-    with torch.no_grad():
-        probe = pts[:2048] + 0.01 * torch.randn(2048, 3, generator=torch.Generator().manual_seed(1))
-        diff = float((field(probe) - ref(probe)).abs().max())
-    assert diff < 1e-5, f"reference and hnf fields disagree by {diff}"
-
-    def ang(g: torch.Tensor) -> float:
-        return normal_metrics(g.double().numpy(), normals)["ang_deg"]
-
-    t, g = _timed(lambda: polyfit_gradient(field, pts, sigma=SIGMA, k=256, sampler="iid", seed=seed))
-    base = ang(g)
+    t, out = _timed(lambda: op(field, 256, "iid"))
+    base = error(out)
     trials = []
     for k in K_CANDIDATES:
         for s in FAST_SAMPLERS:
-            tk, gk = _timed(lambda k=k, s=s: polyfit_gradient(field, pts, sigma=SIGMA, k=k, sampler=s, seed=seed))
-            a = ang(gk)
-            trials.append({"k": k, "sampler": s, "ang_deg": a, "relative": a / base, "seconds": tk,
-                           "qualifies": a <= TOLERANCE * base})
+            tk, out_k = _timed(lambda k=k, s=s: op(field, k, s))
+            e = error(out_k)
+            trials.append({"k": k, "sampler": s, metric: e, "relative": e / base, "seconds": tk,
+                           "qualifies": e <= TOLERANCE * base})
     ok = [r for r in trials if r["qualifies"]]
     if ok:
         k_min = min(r["k"] for r in ok)
-        choice = min((r for r in ok if r["k"] == k_min), key=lambda r: r["ang_deg"])
-    else:  # the claim fails: fall back to k = 256 with the better fast sampler
-        choice = {"k": 256, "sampler": "shared", "qualifies": False}
+        choice = min((r for r in ok if r["k"] == k_min), key=lambda r: r[metric])
+    else:  # the claim fails: fall back to k = 256 with the shared sampler
+        choice = {"k": 256, "sampler": "shared"}
     k_c, s_c = choice["k"], choice["sampler"]
-
+    compiled = compile_field(field)
+    compile_seconds = _timed(lambda: op(compiled, k_c, s_c))[0]  # one-off: compilation + one run
     runs = {
-        "reference iid k=256": lambda: polyfit_gradient(ref, pts, sigma=SIGMA, k=256, sampler="iid", seed=seed),
-        "hnf iid k=256": lambda: polyfit_gradient(field, pts, sigma=SIGMA, k=256, sampler="iid", seed=seed),
-        f"hnf {s_c} k={k_c}": lambda: polyfit_gradient(field, pts, sigma=SIGMA, k=k_c, sampler=s_c, seed=seed),
+        "reference iid k=256": lambda: op(ref, 256, "iid"),
+        "hnf iid k=256": lambda: op(field, 256, "iid"),
+        f"hnf {s_c} k={k_c}": lambda: op(field, k_c, s_c),
+        f"hnf --compile {s_c} k={k_c}": lambda: op(compiled, k_c, s_c),
     }
     times: dict[str, list[float]] = {name: [] for name in runs}
     outputs: dict[str, torch.Tensor] = {}
@@ -202,20 +206,43 @@ def versus_reference(field: HybridField, pts: torch.Tensor, normals: np.ndarray,
             dt, out = _timed(fn)
             times[name].append(dt)
             outputs[name] = out
-    names = list(runs)
     med = {name: statistics.median(ts) for name, ts in times.items()}
-    ref_name, hnf_iid, hnf_fast = names
+    ref_name, hnf_iid, hnf_fast, hnf_compiled = list(runs)
     rounds = [r / f for r, f in zip(times[ref_name], times[hnf_fast])]
     return {
-        "queries": len(pts), "sigma": SIGMA, "max_field_difference": diff,
-        "iid256_ang_deg": base, "iid256_seconds_first": t, "reference_ang_deg": ang(outputs[ref_name]),
-        "trials": trials, "tolerance": TOLERANCE, "chosen": {"k": k_c, "sampler": s_c},
-        "chosen_ang_deg": ang(outputs[hnf_fast]), "claim_holds_accuracy": bool(ok),
-        "times": times, "median_seconds": med,
+        "sigma": SIGMA, f"iid256_{metric}": base, "iid256_seconds_first": t,
+        f"reference_{metric}": error(outputs[ref_name]), "trials": trials, "tolerance": TOLERANCE,
+        "chosen": {"k": k_c, "sampler": s_c}, f"chosen_{metric}": error(outputs[hnf_fast]),
+        "claim_holds_accuracy": bool(ok), "times": times, "median_seconds": med,
         "speedup": med[ref_name] / med[hnf_fast], "speedup_median_of_rounds": statistics.median(rounds),
         "field_speedup": med[ref_name] / med[hnf_iid], "sample_speedup": med[hnf_iid] / med[hnf_fast],
-        "names": {"reference": ref_name, "hnf_iid": hnf_iid, "hnf_fast": hnf_fast},
+        f"compiled_{metric}": error(outputs[hnf_compiled]), "compile_seconds": compile_seconds,
+        "compiled_speedup": med[ref_name] / med[hnf_compiled],
+        "compiled_speedup_median_of_rounds": statistics.median(
+            [r / c for r, c in zip(times[ref_name], times[hnf_compiled])]),
+        "compile_gain": med[hnf_fast] / med[hnf_compiled],
+        "compiled_fallback": compiled.fallback_reason,
+        "names": {"reference": ref_name, "hnf_iid": hnf_iid, "hnf_fast": hnf_fast, "hnf_compiled": hnf_compiled},
     }
+
+
+def versus_reference(field: HybridField, pts: torch.Tensor, normals: np.ndarray, repeats: int, seed: int) -> dict:
+    """(b): normals by the linear fit, hnf vs the authors' set-up at its mean angle."""
+    ref = ReferenceField(field.config).load_from(field).eval()
+    n_probe = min(2048, len(pts))
+    with torch.no_grad():
+        probe = pts[:n_probe] + 0.01 * torch.randn(n_probe, 3, generator=torch.Generator().manual_seed(1))
+        diff = float((field(probe) - ref(probe)).abs().max())
+    assert diff < 1e-5, f"reference and hnf fields disagree by {diff}"
+
+    def normals_by(f, k: int, s: str) -> torch.Tensor:
+        return polyfit_gradient(f, pts, sigma=SIGMA, k=k, sampler=s, seed=seed)
+
+    def ang(g: torch.Tensor) -> float:
+        return normal_metrics(g.double().numpy(), normals)["ang_deg"]
+
+    return {"queries": len(pts), "max_field_difference": diff,
+            **_race_at_reference_accuracy(field, normals_by, ang, "ang_deg", repeats)}
 
 
 # --------------------------------------------------------------------------- (d)
@@ -229,7 +256,6 @@ def gt_mean_curvature(ckpt, mesh: Path, n: int, seed: int) -> np.ndarray:
 def curvature_versus_reference(field: HybridField, pts: torch.Tensor, gt_mean: np.ndarray, repeats: int,
                                seed: int) -> dict:
     """(d): mean curvature by the quadratic fit, hnf vs the authors' set-up at its RRE."""
-    ref = ReferenceField(field.config).load_from(field).eval().requires_grad_(False)
 
     def mean_h(f, k: int, s: str) -> torch.Tensor:
         return curvature(f, pts, "mean", "polyfit", sigma=SIGMA, k=k, sampler=s, seed=seed)[0]
@@ -237,46 +263,7 @@ def curvature_versus_reference(field: HybridField, pts: torch.Tensor, gt_mean: n
     def rre(v: torch.Tensor) -> float:
         return curvature_metrics(v.double().numpy(), gt_mean)["rre_mean"]
 
-    t, v = _timed(lambda: mean_h(field, 256, "iid"))
-    base = rre(v)
-    trials = []
-    for k in K_CANDIDATES:
-        for s in FAST_SAMPLERS:
-            tk, vk = _timed(lambda k=k, s=s: mean_h(field, k, s))
-            e = rre(vk)
-            trials.append({"k": k, "sampler": s, "rre_mean": e, "relative": e / base, "seconds": tk,
-                           "qualifies": e <= TOLERANCE * base})
-    ok = [r for r in trials if r["qualifies"]]
-    if ok:
-        k_min = min(r["k"] for r in ok)
-        choice = min((r for r in ok if r["k"] == k_min), key=lambda r: r["rre_mean"])
-    else:
-        choice = {"k": 256, "sampler": "shared"}
-    k_c, s_c = choice["k"], choice["sampler"]
-    runs = {
-        "reference iid k=256": lambda: mean_h(ref, 256, "iid"),
-        "hnf iid k=256": lambda: mean_h(field, 256, "iid"),
-        f"hnf {s_c} k={k_c}": lambda: mean_h(field, k_c, s_c),
-    }
-    times: dict[str, list[float]] = {name: [] for name in runs}
-    outputs: dict[str, torch.Tensor] = {}
-    for _ in range(repeats):
-        for name, fn in runs.items():
-            dt, out = _timed(fn)
-            times[name].append(dt)
-            outputs[name] = out
-    med = {name: statistics.median(ts) for name, ts in times.items()}
-    ref_name, hnf_iid, hnf_fast = list(runs)
-    rounds = [r / f for r, f in zip(times[ref_name], times[hnf_fast])]
-    return {
-        "queries": len(pts), "sigma": SIGMA, "degree": 2, "iid256_rre_mean": base, "iid256_seconds_first": t,
-        "reference_rre_mean": rre(outputs[ref_name]), "trials": trials, "tolerance": TOLERANCE,
-        "chosen": {"k": k_c, "sampler": s_c}, "chosen_rre_mean": rre(outputs[hnf_fast]),
-        "claim_holds_accuracy": bool(ok), "times": times, "median_seconds": med,
-        "speedup": med[ref_name] / med[hnf_fast], "speedup_median_of_rounds": statistics.median(rounds),
-        "field_speedup": med[ref_name] / med[hnf_iid], "sample_speedup": med[hnf_iid] / med[hnf_fast],
-        "names": {"reference": ref_name, "hnf_iid": hnf_iid, "hnf_fast": hnf_fast},
-    }
+    return {"queries": len(pts), "degree": 2, **_race_at_reference_accuracy(field, mean_h, rre, "rre_mean", repeats)}
 
 
 # --------------------------------------------------------------------------- (c)
@@ -344,6 +331,18 @@ def _carried(part: dict) -> str:
     return f" (carried over from the run of {part['date']}{threads})" if part.get("carried_over") else ""
 
 
+def _compiled_lines(part: dict) -> list[str]:
+    if "compiled_speedup" not in part:
+        return []
+    n = part["names"]
+    fallback = f" (torch.compile FAILED: {part['compiled_fallback']})" if part.get("compiled_fallback") else ""
+    return ["", f"With `--compile`{fallback}: {n['reference']} -> {n['hnf_compiled']}: "
+            f"**{part['compiled_speedup']:.2f}x** (median of per-round ratios "
+            f"{part['compiled_speedup_median_of_rounds']:.2f}x; compiling gains {part['compile_gain']:.2f}x over "
+            f"the same run without it), after a one-off {part['compile_seconds']:.1f} s for compilation and the "
+            "first run (not in the timings)."]
+
+
 def markdown(result: dict) -> str:
     meta = result["meta"]
     lines = [f"Operator speed, torch threads: {meta['threads']}, torch {meta['torch']} ({meta['date']}); "
@@ -375,14 +374,15 @@ def markdown(result: dict) -> str:
                          f"{'yes' if r['qualifies'] else 'no'} |")
         lines += ["", "| set-up | Ang (deg) | median time (s) | runs (s) |", "|---|---|---|---|"]
         angs = {n["reference"]: b["reference_ang_deg"], n["hnf_iid"]: b["iid256_ang_deg"],
-                n["hnf_fast"]: b["chosen_ang_deg"]}
+                n["hnf_fast"]: b["chosen_ang_deg"], n.get("hnf_compiled"): b.get("compiled_ang_deg")}
         for name, ts in b["times"].items():
             lines.append(f"| {name} | {angs[name]:.3f} | {b['median_seconds'][name]:.2f} | "
                          f"{', '.join(f'{t:.2f}' for t in ts)} |")
         lines += ["", f"Speedup {n['reference']} -> {n['hnf_fast']}: **{b['speedup']:.2f}x** (ratio of medians; "
                   f"median of per-round ratios {b['speedup_median_of_rounds']:.2f}x) = faster field "
                   f"{b['field_speedup']:.2f}x x fewer samples {b['sample_speedup']:.2f}x. "
-                  f"Target >= 3x. Accuracy criterion met: {'yes' if b['claim_holds_accuracy'] else 'NO'}."]
+                  f"Target >= 5x. Accuracy criterion met: {'yes' if b['claim_holds_accuracy'] else 'NO'}.",
+                  *_compiled_lines(b)]
     d = result.get("curvature_versus_reference")
     if d is not None:
         n = d["names"]
@@ -397,14 +397,15 @@ def markdown(result: dict) -> str:
                          f"{'yes' if r['qualifies'] else 'no'} |")
         lines += ["", "| set-up | RRE | median time (s) | runs (s) |", "|---|---|---|---|"]
         errs = {n["reference"]: d["reference_rre_mean"], n["hnf_iid"]: d["iid256_rre_mean"],
-                n["hnf_fast"]: d["chosen_rre_mean"]}
+                n["hnf_fast"]: d["chosen_rre_mean"], n.get("hnf_compiled"): d.get("compiled_rre_mean")}
         for name, ts in d["times"].items():
             lines.append(f"| {name} | {errs[name]:.4f} | {d['median_seconds'][name]:.2f} | "
                          f"{', '.join(f'{t:.2f}' for t in ts)} |")
         lines += ["", f"Speedup {n['reference']} -> {n['hnf_fast']}: **{d['speedup']:.2f}x** (ratio of medians; "
                   f"median of per-round ratios {d['speedup_median_of_rounds']:.2f}x) = faster field "
                   f"{d['field_speedup']:.2f}x x fewer samples {d['sample_speedup']:.2f}x. "
-                  f"Target >= 5x. Accuracy criterion met: {'yes' if d['claim_holds_accuracy'] else 'NO'}."]
+                  f"Target >= 5x. Accuracy criterion met: {'yes' if d['claim_holds_accuracy'] else 'NO'}.",
+                  *_compiled_lines(d)]
     c = result.get("memory")
     if c:
         rows = c["runs"]

@@ -103,9 +103,15 @@ def target_rows(inp: dict[str, dict | None], gpu_note: str = GPU_NOTE, results: 
         chosen_err = part[f"chosen_{metric}"]
         measured = (f"{part['speedup']:.2f}x ({names['reference']} -> {names['hnf_fast']}; "
                     f"{ref_err:.3f} -> {chosen_err:.3f}{unit})")
-        met = _yes(part["speedup"] >= 5 and part["claim_holds_accuracy"])
-        note = (f"faster field {part['field_speedup']:.2f}x x fewer samples {part['sample_speedup']:.2f}x; "
-                f"accuracy criterion {'met' if part['claim_holds_accuracy'] else 'NOT met'}; "
+        best = part["speedup"]
+        if "compiled_speedup" in part and not part.get("compiled_fallback"):
+            best = max(best, part["compiled_speedup"])
+            measured += f"; with --compile {part['compiled_speedup']:.2f}x ({names['hnf_compiled']})"
+        met = _yes(best >= 5 and part["claim_holds_accuracy"])
+        note = (f"faster field {part['field_speedup']:.2f}x x fewer samples {part['sample_speedup']:.2f}x"
+                + (f" x compiled {part['compile_gain']:.2f}x (one-off {part['compile_seconds']:.0f} s compile, "
+                   "not timed)" if "compile_gain" in part else "")
+                + f"; accuracy criterion {'met' if part['claim_holds_accuracy'] else 'NOT met'}; "
                 f"{part['queries']} queries")
         rows.append(_row(t, measured + _smoke(speed), met, "operator_speed.json", note))
 

@@ -17,6 +17,7 @@ import typer
 from hnf_cli import __version__
 from hnf_cli.cli_options import (
     ChunkOpt,
+    CompileOpt,
     DeviceOpt,
     ForceOpt,
     HOpt,
@@ -39,6 +40,7 @@ from hnf_cli.cli_support import (
     emit_report,
     fail,
     handle_errors,
+    maybe_compiled,
     progress_bar,
     require_positive,
     resolve_device,
@@ -199,9 +201,16 @@ def _finish_resume_state(path: Optional[Path]) -> None:
         remove_resume_state(path)
 
 
+def _maybe_compiled(ckpt, compile_field: bool):
+    """``ckpt`` with its field wrapped for ``--compile`` when asked."""
+    ckpt.field = maybe_compiled(ckpt.field, compile_field)
+    return ckpt
+
+
 def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optional[str], n: int,
                opts_kwargs: dict, quantity: Optional[str], device: str, force: bool, as_json: bool,
-               quiet: bool, colormap: bool = True, mesh: Optional[Path] = None) -> None:
+               quiet: bool, colormap: bool = True, mesh: Optional[Path] = None, compile_field: bool = False
+               ) -> None:
     """Shared body of `normals` and `curvature`: points, operator, frames, files, report."""
     from hnf_cli.fields.checkpoint import load_checkpoint
     from hnf_cli.io.outputs import check_output_path, write_json_report, write_output
@@ -232,7 +241,7 @@ def _run_query(kind: str, checkpoint: Path, output: Optional[str], points: Optio
         check_output_path(out, force)
         check_output_path(report_path, force)
     torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, torch_device)
+    ckpt = _maybe_compiled(load_checkpoint(checkpoint, torch_device), compile_field)
     started = time.perf_counter()
     pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
     with progress_bar(kind, len(pts), enabled=not quiet) as update:
@@ -353,6 +362,7 @@ def normals(
     max_memory: MemOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    compile_field: CompileOpt = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -364,7 +374,7 @@ def normals(
     _run_query("normals", checkpoint, output, points, n,
                dict(method=method, sigma=sigma, h=h, k=k, sampler=sampler, degree=degree, samples=samples,
                     seed=seed, chunk=chunk, max_memory_mb=max_memory), None, device, force, as_json, quiet,
-               mesh=mesh)
+               mesh=mesh, compile_field=compile_field)
 
 
 @app.command("curvature")
@@ -390,6 +400,7 @@ def curvature_command(
     no_color: Annotated[bool, typer.Option("--no-color", help="PLY: no colour map of the value.")] = False,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    compile_field: CompileOpt = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -402,7 +413,7 @@ def curvature_command(
     _run_query("curvature", checkpoint, output, points, n,
                dict(method=method, sigma=sigma, h=h, k=k, sampler=sampler, seed=seed, chunk=chunk,
                     max_memory_mb=max_memory), quantity, device, force, as_json, quiet, colormap=not no_color,
-               mesh=mesh)
+               mesh=mesh, compile_field=compile_field)
 
 
 @app.command()
@@ -542,7 +553,7 @@ def _check_fit_k(k: int, degree: int) -> None:
 
 
 def _prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], force: bool, device: str,
-                      eval_points: int, seed: int, quiet: bool):
+                      eval_points: int, seed: int, quiet: bool, compile_field: bool = False):
     """Checks and loading shared by evaluate and sweep-sigma: (checkpoint, truth, device)."""
     from hnf_cli.fields.checkpoint import load_checkpoint
     from hnf_cli.io.outputs import check_output_path
@@ -552,7 +563,7 @@ def _prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], f
     if not mesh.exists():
         raise HnfError(f"mesh {mesh} does not exist; check the path")
     torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, torch_device)
+    ckpt = _maybe_compiled(load_checkpoint(checkpoint, torch_device), compile_field)
     return ckpt, _load_truth(ckpt, mesh, eval_points, seed, torch_device, quiet), torch_device
 
 
@@ -591,6 +602,7 @@ def evaluate(
     chunk: ChunkOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    compile_field: CompileOpt = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -635,7 +647,7 @@ def evaluate(
     md_path = out.with_suffix(".md")
     started = time.perf_counter()
     ckpt, truth, torch_device = _prepare_mesh_job(checkpoint, mesh, (out, md_path), force, device, eval_points,
-                                                  seed, quiet)
+                                                  seed, quiet, compile_field)
     settings = MethodSettings(polyfit_sigma=sigma, gad_sigma=gad_sigma, fd_h=h, sfd_h=sfd_h,
                               curvature_sigma=curvature_sigma, curvature_h=curvature_h, k=k, sampler=sampler,
                               degree=degree, seed=seed, chunk=chunk)
@@ -718,6 +730,7 @@ def sweep_sigma(
     chunk: ChunkOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    compile_field: CompileOpt = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print only the best value (for shell capture); "
@@ -754,7 +767,7 @@ def sweep_sigma(
     png = out.with_suffix(".png")
     started = time.perf_counter()
     ckpt, truth, torch_device = _prepare_mesh_job(checkpoint, mesh, (out, png), force, device, eval_points, seed,
-                                                  True)
+                                                  True, compile_field)
     settings = MethodSettings(k=k, sampler=sampler, degree=degree, seed=seed, chunk=chunk)
     criterion = "ang_deg" if target == "normals" else "rre_mean"
     evaluate_one = evaluate_normals if target == "normals" else evaluate_curvature

@@ -14,8 +14,16 @@ from typing import Annotated, Any, Optional
 import numpy as np
 import typer
 
-from hnf_cli.cli_options import DeviceOpt, ForceOpt, JsonOpt, KOpt, QuietOpt, SamplerOpt, SeedOpt
-from hnf_cli.cli_support import emit_report, handle_errors, progress_bar, require_positive, resolve_device, stderr
+from hnf_cli.cli_options import CompileOpt, DeviceOpt, ForceOpt, JsonOpt, KOpt, QuietOpt, SamplerOpt, SeedOpt
+from hnf_cli.cli_support import (
+    emit_report,
+    handle_errors,
+    maybe_compiled,
+    progress_bar,
+    require_positive,
+    resolve_device,
+    stderr,
+)
 from hnf_cli.errors import HnfError, HnfUsageError
 
 DEPTH_TOLERANCE = 0.02
@@ -98,6 +106,7 @@ def render(
     = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    compile_field: CompileOpt = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -149,7 +158,7 @@ def render(
     ckpt = load_checkpoint(checkpoint, torch_device)
     if ckpt.config.dim != 3:
         raise HnfUsageError(f"hnf render needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
-    field = ckpt.field
+    field = maybe_compiled(ckpt.field, compile_field)
     if reference is not None:  # read the mesh before the long work, so a bad file fails at once
         from hnf_cli.evaluation.ground_truth import load_mesh_arrays
 

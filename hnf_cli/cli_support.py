@@ -212,3 +212,12 @@ def _fmt(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:.6g}"
     return str(value)
+
+
+def maybe_compiled(field, enabled: bool):
+    """``field`` wrapped by :func:`~hnf_cli.fields.compiled.compile_field` for ``--compile``."""
+    if not enabled:
+        return field
+    from hnf_cli.fields.compiled import compile_field
+
+    return compile_field(field)

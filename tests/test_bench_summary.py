@@ -116,3 +116,19 @@ def test_main_writes_both_files(summary, tmp_path, capsys):
     assert len(data["targets"]) == 11
     assert (tmp_path / "bench.md").read_text().startswith("# Performance report")
     assert "Targets met" in capsys.readouterr().out
+
+
+def test_compiled_speedup_counts_unless_compilation_fell_back(summary, tmp_path):
+    _write(tmp_path)
+    speed = json.loads((tmp_path / "operator_speed.json").read_text())
+    slow = {**_versus(3.5, True, "ang_deg"), "compiled_speedup": 9.0, "compile_gain": 2.6, "compile_seconds": 20.0,
+            "names": {"reference": "reference iid k=256", "hnf_iid": "hnf iid k=256", "hnf_fast": "hnf sobol k=128",
+                      "hnf_compiled": "hnf --compile sobol k=128"}}
+    speed["versus_reference"] = slow
+    speed["curvature_versus_reference"] = {**slow, "compiled_fallback": "RuntimeError: no compiler",
+                                           "reference_rre_mean": 0.3, "chosen_rre_mean": 0.3}
+    (tmp_path / "operator_speed.json").write_text(json.dumps(speed))
+    rows = {r["target"].split(" at ")[0]: r for r in summary.build(tmp_path)["targets"]}
+    assert rows["Normals"]["met"] == "yes" and "with --compile 9.00x" in rows["Normals"]["measured"]
+    assert "compiled 2.60x" in rows["Normals"]["note"]
+    assert rows["Mean curvature"]["met"] == "NO"  # 3.5x without the compiler that failed

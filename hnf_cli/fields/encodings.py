@@ -31,9 +31,12 @@ def _as_int32(value: int) -> int:
 
 
 def _pairs_as_complex(table: torch.Tensor) -> bool:
-    """Whether rows of ``table`` are float32 pairs that can be viewed as complex64."""
-    return (table.dtype == torch.float32 and table.shape[-1] == 2 and table.is_contiguous()
-            and table.device.type == "cpu")
+    """Whether rows of ``table`` are float32 pairs that can be viewed as complex64.
+
+    Not under ``torch.compile``: inductor has no complex kernels, and the plain gather it
+    generates is faster than either eager variant (measured 4x on the whole field)."""
+    return (not torch.compiler.is_compiling() and table.dtype == torch.float32 and table.shape[-1] == 2
+            and table.is_contiguous() and table.device.type == "cpu")
 
 
 class GatherRows(torch.autograd.Function):

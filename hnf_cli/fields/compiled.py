@@ -1,0 +1,84 @@
+"""Faster no-grad evaluation of a field through ``torch.compile`` (opt-in: ``--compile``).
+
+The sampling operators (polynomial fit, GAD, FD, SFD) spend almost all their time
+evaluating the field without gradients, so compiling that forward pass is the largest
+single speed lever on a CPU. Measured on the bunny NGP field, one thread, 2^16 points:
+eager 0.29 s, compiled 0.07 s (4.1x), after a one-off compilation of about 20 s
+(a few seconds once inductor's on-disk cache is warm). ``dynamic=True`` compiles one
+graph for every batch size, so the operators' last, shorter chunk costs nothing extra.
+
+Anything that needs gradients (autodiff normals, training, fine-tuning) runs the plain
+module: the wrapper only takes the compiled path when autograd is off, or neither the
+points nor the weights require gradients.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = ["CompiledField", "compile_field"]
+
+
+class CompiledField(nn.Module):
+    """A field whose gradient-free forward passes go through ``torch.compile``.
+
+    Parameters
+    ----------
+    field
+        The field (e.g. :class:`~hnf_cli.fields.field.HybridField`); kept as ``.field``,
+        its weights are shared, not copied.
+
+    Notes
+    -----
+    If compilation fails (no C++ compiler, an unsupported device), the wrapper warns
+    once and evaluates the plain module from then on; results are the same either way
+    (checked equal to float32 rounding in the tests).
+    """
+
+    def __init__(self, field: nn.Module):
+        super().__init__()
+        self.field = field
+        self._compiled: Any = None
+        self.fallback_reason: str | None = None
+
+    @property
+    def config(self) -> Any:
+        return self.field.config
+
+    def _needs_graph(self, points: torch.Tensor) -> bool:
+        if not torch.is_grad_enabled():
+            return False
+        return points.requires_grad or any(p.requires_grad for p in self.field.parameters())
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2:
+            return self.field(points)
+        if self._compiled is None:
+            self._compiled = torch.compile(self.field, dynamic=True)
+        try:
+            return self._compiled(points)
+        except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, same results
+            self.fallback_reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            warnings.warn(f"torch.compile failed ({self.fallback_reason}); evaluating the field without it",
+                          RuntimeWarning, stacklevel=2)
+            return self.field(points)
+
+
+def compile_field(field: nn.Module) -> CompiledField:
+    """Wrap ``field`` so that its no-grad evaluations are compiled (see the module doc).
+
+    Parameters
+    ----------
+    field
+        Any torch module mapping ``(N, m)`` points to values.
+
+    Returns
+    -------
+    CompiledField
+        Same call signature and results; an already wrapped field is returned as is.
+    """
+    return field if isinstance(field, CompiledField) else CompiledField(field)
