@@ -22,6 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_field import ReferenceField  # noqa: E402
 
+from hnf_cli.fields.compiled import compile_field  # noqa: E402
 from hnf_cli.fields.config import FieldConfig  # noqa: E402
 from hnf_cli.fields.field import HybridField  # noqa: E402
 from hnf_cli.training.losses import gradient_matching_loss  # noqa: E402
@@ -96,6 +97,10 @@ def bench_arch(arch: str, n: int, repeats: int) -> dict:
     our_opt = make_adam(list(ours.parameters()), 1e-3, torch.device("cpu"))
     t_ref_step, t_step, step_ratio = timed_pair(train_step_fn(ref, ref_opt, x, y),
                                                 train_step_fn(ours, our_opt, x, y), repeats)
+    compiled = compile_field(ours, training=True)  # `hnf train --compile`; the warm-up call compiles
+    compile_seconds = _once(train_step_fn(compiled, our_opt, x, y))
+    t_ref_cstep, t_cstep, cstep_ratio = timed_pair(train_step_fn(ref, ref_opt, x, y),
+                                                   train_step_fn(compiled, our_opt, x, y), repeats)
     g = torch.nn.functional.normalize(x, dim=-1)
     t_ref_ft, t_ft, ft_ratio = timed_pair(reference_finetune_step_fn(ref, ref_opt, x, y, g),
                                           finetune_step_fn(ours, our_opt, x, y, g), repeats)
@@ -104,6 +109,9 @@ def bench_arch(arch: str, n: int, repeats: int) -> dict:
         "eval_per_s": n / t_eval, "ref_eval_per_s": n / t_ref_eval, "eval_ratio": eval_ratio,
         "steps_per_s": 1 / t_step, "ref_steps_per_s": 1 / t_ref_step, "step_ratio": step_ratio,
         "ft_steps_per_s": 1 / t_ft, "ref_ft_steps_per_s": 1 / t_ref_ft, "ft_ratio": ft_ratio,
+        "compiled_steps_per_s": 1 / t_cstep, "compiled_ref_steps_per_s": 1 / t_ref_cstep,
+        "compiled_step_ratio": cstep_ratio, "compile_seconds": compile_seconds,
+        "compiled_fallback": compiled.fallback_reason,
     }
 
 
@@ -120,12 +128,18 @@ def main() -> None:
     (RESULTS / "fields.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     lines = [f"Fields at {args.points} points, {meta['threads']} threads, torch {meta['torch']} ({meta['date']})", "",
              "| arch | evals/s | reference | ratio | train steps/s | reference | ratio "
-             "| fine-tune steps/s | reference | ratio |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| train --compile steps/s | reference | ratio | fine-tune steps/s | reference | ratio |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['arch']} | {r['eval_per_s']:.3g} | {r['ref_eval_per_s']:.3g} | {r['eval_ratio']:.2f}x "
                      f"| {r['steps_per_s']:.2f} | {r['ref_steps_per_s']:.2f} | {r['step_ratio']:.2f}x "
+                     f"| {r['compiled_steps_per_s']:.2f} | {r['compiled_ref_steps_per_s']:.2f} "
+                     f"| {r['compiled_step_ratio']:.2f}x "
                      f"| {r['ft_steps_per_s']:.2f} | {r['ref_ft_steps_per_s']:.2f} | {r['ft_ratio']:.2f}x |")
+    lines += ["", "Ratios: reference time / hnf time, median over interleaved rounds. 'train --compile': hnf's "
+              "step through torch.compile (one-off compilation "
+              + ", ".join(f"{r['arch']} {r['compile_seconds']:.0f} s" for r in rows) + ", not timed); the "
+              "fine-tuning step cannot be compiled (torch.compile has no double backward)."]
     table = "\n".join(lines)
     (RESULTS / "fields.md").write_text(table + "\n")
     print(table)

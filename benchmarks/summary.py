@@ -78,9 +78,15 @@ def target_rows(inp: dict[str, dict | None], gpu_note: str = GPU_NOTE, results: 
     if ngp is None:
         rows.append(_row(t, NOT_RUN, NOT_RUN, "fields.json"))
     else:
-        rows.append(_row(t, f"{ngp['step_ratio']:.2f}x ({ngp['steps_per_s']:.2f} vs {ngp['ref_steps_per_s']:.2f} "
-                         f"steps/s at {ngp['points']} points)", _yes(ngp["step_ratio"] >= 3), "fields.json",
-                         f"field evaluation alone {ngp['eval_ratio']:.2f}x"))
+        measured = (f"{ngp['step_ratio']:.2f}x ({ngp['steps_per_s']:.2f} vs {ngp['ref_steps_per_s']:.2f} "
+                    f"steps/s at {ngp['points']} points)")
+        best, note = ngp["step_ratio"], f"field evaluation alone {ngp['eval_ratio']:.2f}x"
+        if "compiled_step_ratio" in ngp and not ngp.get("compiled_fallback"):
+            best = max(best, ngp["compiled_step_ratio"])
+            measured += (f"; with --compile {ngp['compiled_step_ratio']:.2f}x ({ngp['compiled_steps_per_s']:.2f} vs "
+                         f"{ngp['compiled_ref_steps_per_s']:.2f} steps/s)")
+            note += f"; one-off compilation {ngp['compile_seconds']:.0f} s (not timed)"
+        rows.append(_row(t, measured, _yes(best >= 3), "fields.json", note))
     t = "Fine-tuning (double-backward) step, ngp, 2^14 points: >= 2x its reference"
     if ngp is None or "ft_ratio" not in ngp:
         rows.append(_row(t, NOT_RUN, NOT_RUN, "fields.json",

@@ -132,3 +132,17 @@ def test_compiled_speedup_counts_unless_compilation_fell_back(summary, tmp_path)
     assert rows["Normals"]["met"] == "yes" and "with --compile 9.00x" in rows["Normals"]["measured"]
     assert "compiled 2.60x" in rows["Normals"]["note"]
     assert rows["Mean curvature"]["met"] == "NO"  # 3.5x without the compiler that failed
+
+
+def test_compiled_training_step_counts(summary, tmp_path):
+    _write(tmp_path)
+    fields = json.loads((tmp_path / "fields.json").read_text())
+    fields["rows"][0].update(step_ratio=2.4, compiled_step_ratio=4.2, compiled_steps_per_s=12.0,
+                             compiled_ref_steps_per_s=2.9, compile_seconds=21.0, compiled_fallback=None)
+    (tmp_path / "fields.json").write_text(json.dumps(fields))
+    row = next(r for r in summary.build(tmp_path)["targets"] if r["target"].startswith("Training step"))
+    assert row["met"] == "yes" and "with --compile 4.20x" in row["measured"] and "21 s" in row["note"]
+    fields["rows"][0]["compiled_fallback"] = "RuntimeError: no compiler"
+    (tmp_path / "fields.json").write_text(json.dumps(fields))
+    row = next(r for r in summary.build(tmp_path)["targets"] if r["target"].startswith("Training step"))
+    assert row["met"] == "NO"

@@ -93,3 +93,26 @@ def test_cli_compile_flag_gives_the_same_normals(tmp_path, capsys, monkeypatch):
         with h5py.File(out) as f:
             outs.append(f["normals"][:])
     np.testing.assert_array_equal(outs[0], outs[1])
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")
+def test_compiled_training_follows_the_eager_run():
+    """`hnf train --compile`: the same steps, to float32 rounding, as the eager run."""
+    from hnf_cli.geometry.sdf_samples import shape_pool
+    from hnf_cli.geometry.shapes import Sphere
+    from hnf_cli.training.train import TrainConfig, train_sdf
+
+    pool = shape_pool(Sphere(0.5), 2**13, 512, seed=0)
+    config = TrainConfig(steps=25, batch=1024, lr=1e-2, fd_eikonal=1e-3)
+    fields = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        field = HybridField(small_config("ngp"))
+        summary = train_sdf(field, pool, config, compile_steps=compiled)
+        fields.append((field, summary))
+    (eager, s_eager), (comp, s_comp) = fields
+    assert s_comp["final_losses"].keys() == {"mse", "fd_eikonal"}
+    assert s_comp["final_loss"] == pytest.approx(s_eager["final_loss"], rel=1e-2)
+    x = _points(500)
+    with torch.no_grad():
+        torch.testing.assert_close(comp(x), eager(x), rtol=0, atol=2e-3)

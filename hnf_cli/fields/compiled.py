@@ -7,9 +7,13 @@ eager 0.29 s, compiled 0.07 s (4.1x), after a one-off compilation of about 20 s
 (a few seconds once inductor's on-disk cache is warm). ``dynamic=True`` compiles one
 graph for every batch size, so the operators' last, shorter chunk costs nothing extra.
 
-Anything that needs gradients (autodiff normals, training, fine-tuning) runs the plain
+By default anything that needs gradients (autodiff normals, fine-tuning) runs the plain
 module: the wrapper only takes the compiled path when autograd is off, or neither the
-points nor the weights require gradients.
+points nor the weights require gradients. ``training=True`` (``hnf train --compile``)
+also compiles forward passes that build a graph for one plain backward: a training step
+at 2^14 points measured 0.084 s compiled vs 0.225 s eager (one thread). torch.compile
+cannot differentiate twice, so double-backward losses (eikonal, fine-tuning) must call
+the plain module.
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ class CompiledField(nn.Module):
     field
         The field (e.g. :class:`~hnf_cli.fields.field.HybridField`); kept as ``.field``,
         its weights are shared, not copied.
+    training
+        Also compile passes that need gradients (for a plain backward only).
 
     Notes
     -----
@@ -39,9 +45,10 @@ class CompiledField(nn.Module):
     (checked equal to float32 rounding in the tests).
     """
 
-    def __init__(self, field: nn.Module):
+    def __init__(self, field: nn.Module, training: bool = False):
         super().__init__()
         self.field = field
+        self.training_graphs = training
         self._compiled: Any = None
         self.fallback_reason: str | None = None
 
@@ -50,7 +57,7 @@ class CompiledField(nn.Module):
         return self.field.config
 
     def _needs_graph(self, points: torch.Tensor) -> bool:
-        if not torch.is_grad_enabled():
+        if self.training_graphs or not torch.is_grad_enabled():
             return False
         return points.requires_grad or any(p.requires_grad for p in self.field.parameters())
 
@@ -68,17 +75,19 @@ class CompiledField(nn.Module):
             return self.field(points)
 
 
-def compile_field(field: nn.Module) -> CompiledField:
+def compile_field(field: nn.Module, training: bool = False) -> CompiledField:
     """Wrap ``field`` so that its no-grad evaluations are compiled (see the module doc).
 
     Parameters
     ----------
     field
         Any torch module mapping ``(N, m)`` points to values.
+    training
+        Also compile forward passes that build an autograd graph (plain backward only).
 
     Returns
     -------
     CompiledField
         Same call signature and results; an already wrapped field is returned as is.
     """
-    return field if isinstance(field, CompiledField) else CompiledField(field)
+    return field if isinstance(field, CompiledField) else CompiledField(field, training)

@@ -145,7 +145,8 @@ def _tail_mean(values: list[float]) -> float:
 
 def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
               progress: ProgressFn | None = None, *, state_path: str | Path | None = None,
-              save_every: int = 0, settings: dict[str, Any] | None = None) -> dict[str, Any]:
+              save_every: int = 0, settings: dict[str, Any] | None = None,
+              compile_steps: bool = False) -> dict[str, Any]:
     """Fit ``field`` to ``pool`` with Adam; return the training summary.
 
     The loss is the SDF MSE, plus ``eikonal`` x :func:`~hnf_cli.training.losses.eikonal_loss`
@@ -160,6 +161,10 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
     ``settings``) is continued, and a new one is written every ``save_every`` steps
     (0: never); see :mod:`hnf_cli.training.resume`. The caller deletes it once the
     result is saved.
+
+    ``compile_steps`` runs the MSE and FD-eikonal forward passes through ``torch.compile``
+    (:func:`~hnf_cli.fields.compiled.compile_field`; about 2.7x faster steps on a CPU after
+    a ~20 s compilation); the double-backward terms stay eager.
     """
     from hnf_cli.training.losses import eikonal_loss, fd_eikonal_loss, gradient_matching_loss, sdf_mse
     from hnf_cli.training.resume import load_resume_state, save_resume_state
@@ -170,6 +175,11 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
         raise HnfUsageError(f"--reg-k must exceed {field.config.dim + 1} (the linear fit's coefficients), "
                             f"got {config.reg_k}")
     pool = pool.to(device)
+    forward: Callable[[torch.Tensor], torch.Tensor] = field
+    if compile_steps:
+        from hnf_cli.fields.compiled import compile_field
+
+        forward = compile_field(field, training=True)
     optimizer = make_adam(list(field.parameters()), config.lr, device)
     decay = (config.lr_final / config.lr) ** (1.0 / max(config.steps - 1, 1))
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
@@ -200,7 +210,7 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
         if reg is None:
             idx = torch.randint(len(pool.points), (config.batch,), generator=generator, device=device)
             points = pool.points[idx]
-            parts["mse"] = sdf_mse(field(points), pool.sdf[idx])
+            parts["mse"] = sdf_mse(forward(points), pool.sdf[idx])
             loss = parts["mse"]
         else:
             idx = torch.randint(len(reg.points), (config.batch,), generator=generator, device=device)
@@ -211,7 +221,7 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
             parts["eikonal"] = eikonal_loss(field, points)
             loss = loss + config.eikonal * parts["eikonal"]
         if config.fd_eikonal > 0:
-            parts["fd_eikonal"] = fd_eikonal_loss(field, points, config.fd_h)
+            parts["fd_eikonal"] = fd_eikonal_loss(forward, points, config.fd_h)
             loss = loss + config.fd_eikonal * parts["fd_eikonal"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
