@@ -443,10 +443,10 @@ def finetune(
                                                      "batch for an extra |F - M|^2 term (0: the paper's loss).")]
     = 0.0,
     lam: Annotated[float, typer.Option("--lambda", help="Weight of the gradient-matching term (the paper: 1; "
-                                       "0.01 measured better here, see README).")] = 0.01,
+                                       "1e-3 measured better here, see README).")] = 1e-3,
     batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 4096,
     pool_size: Annotated[int, typer.Option("--pool-size", help="Points whose targets are computed once.")]
-    = 2**16,
+    = 2**18,
     k: Annotated[int, typer.Option("--k", help="Samples per target point.")] = 64,
     sampler: SamplerOpt = "shared",
     mesh: Annotated[Optional[Path], typer.Option("--mesh", help="Judge ensemble members by AD normal error "
@@ -459,6 +459,10 @@ def finetune(
     save_every: SaveEveryOpt = 100,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    compile_field: Annotated[bool, typer.Option("--compile", help="Evaluate the frozen field M through "
+                                                "torch.compile for the pool, the targets and the judge (about 4x "
+                                                "faster there, after a one-off ~20 s compilation); the "
+                                                "double-backward steps stay eager.")] = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -510,7 +514,8 @@ def finetune(
 
         result = run_finetune(parent, config, reference=reference, progress=progress,
                               status=None if quiet else (lambda msg: stderr.print(f"[dim]{msg}[/]")),
-                              state_path=state, save_every=save_every, settings=settings)
+                              state_path=state, save_every=save_every, settings=settings,
+                              compile_field=compile_field)
     sha = save_checkpoint(finetuned_checkpoint(result, parent), output, force=force)
     _finish_resume_state(state)
     summary = result.to_dict()

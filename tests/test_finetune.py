@@ -293,3 +293,24 @@ def test_m_is_not_aliased_by_the_result(sphere_m, exact_reference):
                       reference=exact_reference)
     shared = {id(p) for p in sphere_m.parameters()} & {id(p) for p in result.field.parameters()}
     assert not shared
+
+
+def test_compiled_evaluations_of_m_change_nothing_but_speed(sphere_m, monkeypatch):
+    """`finetune(..., compile_field=True)` routes M's pool, target and judge evaluations
+    through the compiled wrapper (here an identity compiler that counts its calls), and
+    gives the same member as the plain run."""
+    calls = []
+
+    def counting_compile(module, **kwargs):
+        def run(points):
+            calls.append(len(points))
+            return module(points)
+        return run
+
+    cfg = FinetuneConfig(sigmas=(3e-2,), steps=3, pool_size=2**11, holdout=64, batch=128, k=16)
+    plain = finetune(sphere_m, cfg)
+    monkeypatch.setattr(torch, "compile", counting_compile)
+    compiled = finetune(sphere_m, cfg, compile_field=True)
+    assert sum(calls) >= cfg.pool_size * cfg.k  # at least the targets went through it
+    _assert_same_state(_state(plain.field), _state(compiled.field))
+    assert compiled.error == plain.error

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -27,6 +28,11 @@ def project_to_zero_level_set(field: Callable[[torch.Tensor], torch.Tensor], poi
     return x.detach()
 
 
+MIN_YIELD = 1e-3
+"""Smallest fraction of uniform candidates that must reach the surface before
+:func:`sample_zero_level_set` gives up."""
+
+
 def sample_zero_level_set(field: Callable[[torch.Tensor], torch.Tensor], count: int, *, dim: int = 3,
                           seed: int = 0, device: str | torch.device = "cpu", band: float = 0.02,
                           tolerance: float = 1e-4, batch: int = 2**16) -> torch.Tensor:
@@ -34,16 +40,20 @@ def sample_zero_level_set(field: Callable[[torch.Tensor], torch.Tensor], count: 
 
     Uniform candidates in [-1, 1]^dim are kept when |f| < ``band``, projected with
     :func:`project_to_zero_level_set`, and kept when they converged. Deterministic for a
-    given ``seed``; raises HnfError if the field has no zero crossing.
+    given ``seed``; raises HnfError if the field has no zero crossing (nothing found in
+    the first 20 batches) or one too small to give ``count`` points from candidates
+    yielding less than :data:`MIN_YIELD`.
     """
     generator = torch.Generator().manual_seed(seed)
     found: list[torch.Tensor] = []
     have = 0
     tries = 0
-    max_tries = max(20, 8 * count // batch + 8)  # a real surface yields ~2% of the candidates
+    # real surfaces yield 1-4% of the candidates (the bunny 3.9%); the cap only stops a
+    # search whose surface is a speck
+    max_tries = max(20, math.ceil(count / (MIN_YIELD * batch)))
     while have < count:
         tries += 1
-        if tries > max_tries:
+        if tries > max_tries or (tries > 20 and have == 0):
             raise HnfError(f"found only {have} of {count} points on the field's zero level set; "
                            "is this a signed distance field with a surface inside [-1, 1]^3?")
         cand = (torch.rand(batch, dim, generator=generator) * 2 - 1).to(device)

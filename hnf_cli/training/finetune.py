@@ -95,15 +95,18 @@ class FinetuneConfig:
     lr_final: float | None = None
     """Learning rate at the last step, reached by exponential decay from ``lr``
     (None: constant ``lr``, as the paper)."""
-    lam: float = 0.01
+    lam: float = 1e-3
     """Weight of the gradient-matching term against the consistency term. The paper
     used 1; on the bunny (lr 2e-3, 250 steps) 1 left the surface shifted by 8e-3
-    (mean |F| on mesh points; 2e-4 before) at 2.6 deg, 0.01 by 6e-4 at 2.4 deg."""
+    (mean |F| on mesh points; 2e-4 before) at 2.6 deg, 0.01 by 6e-4 at 2.4 deg. On the
+    cow (400 steps) 1e-2 / 1e-3 / 1e-4 gave AD angle 7.03 / 6.49 / 9.78 deg (12.82
+    before) and Chamfer +17.3 / +7.0 / +4.6 %."""
     batch: int = 4096
     """Points per step, drawn with replacement from the pool."""
-    pool_size: int = 2**16
+    pool_size: int = 2**18
     """Pool points (and targets) per member: 1/2 on M's zero level set, 3/8 near it,
-    1/8 uniform in the cube."""
+    1/8 uniform in the cube. On the cow at lambda 1e-3, 2^18 instead of 2^16 gave
+    5.86 instead of 6.49 deg at the same Chamfer (+7.5 / +7.0 %)."""
     k: int = 64
     """Samples per query of the polynomial-fit targets."""
     sampler: str = "shared"
@@ -504,12 +507,14 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
                   selection: SelectionSet, curve_start: float, config: FinetuneConfig,
                   device: torch.device, progress: ProgressFn | None, status: StatusFn | None,
                   resume: dict[str, Any] | None = None,
-                  save: Callable[[dict[str, Any]], None] | None = None, save_every: int = 0
+                  save: Callable[[dict[str, Any]], None] | None = None, save_every: int = 0,
+                  evaluator: torch.nn.Module | None = None
                   ) -> tuple[MemberSummary, torch.nn.Module | None]:
+    evaluator = frozen if evaluator is None else evaluator  # M's gradient-free evaluations
     clock = time.perf_counter()
     if status is not None:
         status(f"member {index + 1}/{len(config.members)}: targets ({config.parameter} = {value:g})")
-    values, grads = compute_targets(frozen, pool, target=config.target, value=value, k=config.k,
+    values, grads = compute_targets(evaluator, pool, target=config.target, value=value, k=config.k,
                                     sampler=config.sampler, seed=config.seed)
     targets_seconds = time.perf_counter() - clock
     model = copy.deepcopy(frozen).requires_grad_(True).train()
@@ -546,7 +551,7 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
             noise = torch.randn(batch.shape, generator=generator, device=device)
             fresh = (batch + config.fresh_consistency * noise).clamp(-1, 1)
             with torch.no_grad():
-                anchor = frozen(fresh).reshape(-1)
+                anchor = evaluator(fresh).reshape(-1)
             total = total + torch.mean((model(fresh).reshape(-1) - anchor) ** 2)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -594,7 +599,7 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
 def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: FinetuneConfig | None = None, *,
              reference: Any = None, pool: torch.Tensor | None = None, progress: ProgressFn | None = None,
              status: StatusFn | None = None, state_path: str | Path | None = None, save_every: int = 0,
-             settings: dict[str, Any] | None = None) -> FinetuneResult:
+             settings: dict[str, Any] | None = None, compile_field: bool = False) -> FinetuneResult:
     """Fine-tune an ensemble of copies of M and keep the best one.
 
     Parameters
@@ -621,6 +626,10 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         ``state_path`` by an interrupted run with the same ``settings`` and config, and
         save one every ``save_every`` steps of a member (0: never). Finished members are
         kept in it; the pool, selection set and targets are recomputed from the seed.
+    compile_field
+        Evaluate M through ``torch.compile`` for the pool, the targets and the judge
+        (:func:`~hnf_cli.fields.compiled.compile_field`; the members' double-backward
+        steps cannot be compiled). Same results to float32 rounding.
 
     Returns
     -------
@@ -641,17 +650,22 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         raise HnfUsageError("fine-tuning needs a checkpoint or a torch module with parameters")
     device = next(field_m.parameters()).device
     frozen = copy.deepcopy(field_m).eval().requires_grad_(False)
+    evaluator: torch.nn.Module = frozen
+    if compile_field:
+        from hnf_cli.fields.compiled import compile_field as wrap
+
+        evaluator = wrap(frozen)
     if pool is None:
         if status is not None:
             status(f"sampling {config.pool_size} points on the field's surface")
-        pool = finetune_pool(frozen, config.pool_size, config.seed, device)
+        pool = finetune_pool(evaluator, config.pool_size, config.seed, device)
     else:
         pool = torch.as_tensor(pool, dtype=torch.float32, device=device)
         if pool.ndim != 2 or pool.shape[1] != _field_dim(frozen) or len(pool) == 0:
             raise HnfUsageError(f"pool must be a non-empty (P, {_field_dim(frozen)}) array, got {tuple(pool.shape)}")
     if status is not None:
         status("preparing the selection set" + ("" if reference is not None else " (M's polyfit normals)"))
-    selection = selection_set(frozen, config, reference, device)
+    selection = selection_set(evaluator, config, reference, device)
     pre_metrics = ad_normal_error(frozen, selection)
     curve_start = (pre_metrics["ang_deg"] if config.curve_points >= len(selection.points)
                    else ad_normal_error(frozen, selection, config.curve_points)["ang_deg"])
@@ -685,7 +699,8 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
             else None
         summary, model = _train_member(frozen, index, value, pool, selection, curve_start, config, device,
                                        progress, status, resume=resume,
-                                       save=saver if state_path is not None else None, save_every=save_every)
+                                       save=saver if state_path is not None else None, save_every=save_every,
+                                       evaluator=evaluator)
         members.append(summary)
         if model is not None and (best_index < 0 or summary.error < members[best_index].error):
             best_index, best_field = index, model
