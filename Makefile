@@ -172,8 +172,8 @@ FT_POLY_OPTS := --steps 4000 --sigmas 1e-3,6e-3 --pool-size 262144 --k 256
 FT_FD_OPTS   := --steps 4000 --hs 0.0625,0.03125,0.015625,0.0078125,0.00390625 --pool-size 262144
 T2_EVAL_OPTS := --eval-points 262144 --mc-resolution 256
 else
-FT_POLY_OPTS := --steps 400 --sigma 1e-2 --lambda 1e-3 --pool-size 262144 --compile
-FT_FD_OPTS   := --steps 400 --hs 0.015625 --lambda 1e-3 --pool-size 262144 --compile
+FT_POLY_OPTS := --steps 400 --sigma 1e-2 --lambda 3e-4 --pool-size 262144 --compile
+FT_FD_OPTS   := --steps 400 --hs 0.015625 --lambda 3e-4 --pool-size 262144 --compile
 T2_EVAL_OPTS := --eval-points 8192 --mc-resolution 128
 endif
 

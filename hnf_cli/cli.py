@@ -443,7 +443,7 @@ def finetune(
                                                      "batch for an extra |F - M|^2 term (0: the paper's loss).")]
     = 0.0,
     lam: Annotated[float, typer.Option("--lambda", help="Weight of the gradient-matching term (the paper: 1; "
-                                       "1e-3 measured better here, see README).")] = 1e-3,
+                                       "3e-4 measured better here, see README).")] = 3e-4,
     batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 4096,
     pool_size: Annotated[int, typer.Option("--pool-size", help="Points whose targets are computed once.")]
     = 2**18,

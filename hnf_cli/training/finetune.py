@@ -95,12 +95,12 @@ class FinetuneConfig:
     lr_final: float | None = None
     """Learning rate at the last step, reached by exponential decay from ``lr``
     (None: constant ``lr``, as the paper)."""
-    lam: float = 1e-3
+    lam: float = 3e-4
     """Weight of the gradient-matching term against the consistency term. The paper
     used 1; on the bunny (lr 2e-3, 250 steps) 1 left the surface shifted by 8e-3
-    (mean |F| on mesh points; 2e-4 before) at 2.6 deg, 0.01 by 6e-4 at 2.4 deg. On the
-    cow (400 steps) 1e-2 / 1e-3 / 1e-4 gave AD angle 7.03 / 6.49 / 9.78 deg (12.82
-    before) and Chamfer +17.3 / +7.0 / +4.6 %."""
+    (mean |F| on mesh points; 2e-4 before). With a 2^18 pool and 400 steps, 1e-3 / 3e-4
+    gave AD angle 2.25 / 2.13 deg on the bunny (7.73 before; Chamfer +2.5 / +1.2 %) and
+    5.86 / 6.31 deg on the cow (12.82; Chamfer +7.5 / +5.1 %)."""
     batch: int = 4096
     """Points per step, drawn with replacement from the pool."""
     pool_size: int = 2**18
