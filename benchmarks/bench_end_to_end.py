@@ -48,6 +48,9 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_report  # noqa: E402
+
 # (module, attribute, label) of the functions timed inside each command; a probe called inside
 # another (load_mesh_arrays inside cached_mesh_ground_truth) counts in the inner one only
 PROBES = (
@@ -260,11 +263,7 @@ def main(argv: list[str] | None = None) -> int:
               "steps": steps, "total_wall_seconds": sum(s["wall_seconds"] for s in steps)}
     if from_ckpt is not None:
         result["training_from_checkpoint"] = from_ckpt
-    text = markdown(result)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps(result, indent=2, default=str))
-    args.out.with_suffix(".md").write_text(text + "\n")
-    print(text)
+    write_report(args.out, result, markdown(result), default=str)
     return 0
 
 

@@ -43,6 +43,9 @@ from pathlib import Path
 
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_report  # noqa: E402
+
 MIB = 2**20
 SIGMA = 1e-2
 H = 2 / 128
@@ -58,22 +61,14 @@ _SCRIPT = textwrap.dedent(
     sys.path.insert(0, {bench!r})
     from pathlib import Path
     from operator_speed import make_field
+    from common import proc_status as status, reset_peak_rss
     from hnf_cli.operators import gradient
-
-    def status(key):
-        with open("/proc/self/status") as f:
-            return next(int(line.split()[1]) for line in f if line.startswith(key + ":"))
 
     field, source, _ = make_field(Path({ckpt!r}) if {ckpt!r} else None)
     pts = torch.rand({n}, 3, generator=torch.Generator().manual_seed(0)) * 1.8 - 0.9
     gradient(field, pts[:64], {method}, {kwargs}, max_memory_mb={budget})  # warm-up: lazy allocations, stencils
     load_peak, before = status("VmHWM"), status("VmRSS")
-    try:  # reset the high-water mark: VmHWM below is the operator's peak (the whole process's RSS)
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        reset = True
-    except OSError:
-        reset = False
+    reset = reset_peak_rss()  # VmHWM below: the operator's peak (the whole process's RSS)
     start = time.perf_counter()
     out = gradient(field, pts, {method}, {kwargs}, max_memory_mb={budget})
     seconds = time.perf_counter() - start
@@ -183,11 +178,7 @@ def main(argv: list[str] | None = None) -> None:
                        "machine": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d %H:%M"),
                        "total_seconds": time.perf_counter() - t0},
               "runs": runs, "analysis": analyse(runs, args.max_memory)}
-    text = markdown(result)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps(result, indent=2))
-    args.out.with_suffix(".md").write_text(text + "\n")
-    print(text)
+    write_report(args.out, result, markdown(result))
 
 
 if __name__ == "__main__":

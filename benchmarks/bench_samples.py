@@ -23,7 +23,6 @@ points, 1 seed, k up to 64 plus 256 (a smoke run, not a measurement).
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import sys
@@ -38,6 +37,9 @@ from hnf_cli.evaluation.ground_truth import cached_mesh_ground_truth
 from hnf_cli.evaluation.metrics import normal_metrics
 from hnf_cli.fields.checkpoint import load_checkpoint
 from hnf_cli.operators.polyfit import polyfit_gradient
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_report  # noqa: E402
 
 SIGMA = 1e-2
 SAMPLERS = ("iid", "sobol", "shared")
@@ -171,10 +173,7 @@ def main(argv: list[str] | None = None) -> None:
               "rows": rows, "analysis": analyse(rows)}
     result["meta"]["total_seconds"] = time.perf_counter() - t0
     plot(result, png)
-    text = markdown(result)
-    args.out.with_suffix(".json").write_text(json.dumps(result, indent=2))
-    args.out.with_suffix(".md").write_text(text + "\n")
-    print(text)
+    write_report(args.out, result, markdown(result))
 
 
 if __name__ == "__main__":

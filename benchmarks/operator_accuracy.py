@@ -40,7 +40,6 @@ Markdown.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -53,6 +52,9 @@ from hnf_cli.evaluation.ground_truth import cached_mesh_ground_truth
 from hnf_cli.evaluation.metrics import curvature_metrics, normal_metrics
 from hnf_cli.fields.checkpoint import load_checkpoint
 from hnf_cli.operators import curvature, gradient
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import THREADS_HELP, write_report  # noqa: E402
 
 FD_STEPS = [2.0 / 2**i for i in range(5, 10)]
 GAD_SIGMAS = [2e-3, 5e-3, 1e-2]
@@ -229,18 +231,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--points", type=int, default=8192)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/operator_accuracy"))
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch intra-op threads (default: torch's). On a CPU shared with other jobs, 1 thread "
-                        "gives far steadier timings: 2 threads competing for 2 busy cores lose 3-6x to descheduling")
+    parser.add_argument("--threads", type=int, default=None, help=THREADS_HELP)
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     result = run_all(args)
-    text = markdown(result)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps(result, indent=2))
-    args.out.with_suffix(".md").write_text(text + "\n")
-    print(text)
+    write_report(args.out, result, markdown(result))
 
 
 if __name__ == "__main__":

@@ -57,6 +57,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import THREADS_HELP, write_report  # noqa: E402
 from reference_field import ReferenceField  # noqa: E402
 
 from hnf_cli.evaluation.ground_truth import cached_mesh_ground_truth  # noqa: E402
@@ -164,7 +165,8 @@ def fit_overhead(field, pts: torch.Tensor, k: int, repeats: int, seed: int) -> d
 # --------------------------------------------------------------------------- (b)
 
 
-def _race_at_reference_accuracy(field: HybridField, op, error, metric: str, repeats: int) -> dict:
+def _race_at_reference_accuracy(field: HybridField, ref: ReferenceField, op, error, metric: str,
+                                repeats: int) -> dict:
     """Shared body of (b) and (d).
 
     ``op(f, k, sampler)`` runs the operator on field ``f``; ``error(out)`` scores its
@@ -172,9 +174,8 @@ def _race_at_reference_accuracy(field: HybridField, op, error, metric: str, repe
     :data:`K_CANDIDATES` (best fast sampler at that k) whose error is within
     :data:`TOLERANCE` of hnf's iid k = 256, then times the reference field with iid
     k = 256, hnf with iid k = 256 and hnf at the chosen k, alternately, ``repeats``
-    rounds.
+    rounds. ``ref`` is the reference field with ``field``'s weights.
     """
-    ref = ReferenceField(field.config).load_from(field).eval().requires_grad_(False)
     t, out = _timed(lambda: op(field, 256, "iid"))
     base = error(out)
     trials = []
@@ -226,9 +227,14 @@ def _race_at_reference_accuracy(field: HybridField, op, error, metric: str, repe
     }
 
 
+def _reference(field: HybridField) -> ReferenceField:
+    """The straightforward reference field with ``field``'s weights, frozen."""
+    return ReferenceField(field.config).load_from(field).eval().requires_grad_(False)
+
+
 def versus_reference(field: HybridField, pts: torch.Tensor, normals: np.ndarray, repeats: int, seed: int) -> dict:
     """(b): normals by the linear fit, hnf vs the authors' set-up at its mean angle."""
-    ref = ReferenceField(field.config).load_from(field).eval()
+    ref = _reference(field)
     n_probe = min(2048, len(pts))
     with torch.no_grad():
         probe = pts[:n_probe] + 0.01 * torch.randn(n_probe, 3, generator=torch.Generator().manual_seed(1))
@@ -242,7 +248,7 @@ def versus_reference(field: HybridField, pts: torch.Tensor, normals: np.ndarray,
         return normal_metrics(g.double().numpy(), normals)["ang_deg"]
 
     return {"queries": len(pts), "max_field_difference": diff,
-            **_race_at_reference_accuracy(field, normals_by, ang, "ang_deg", repeats)}
+            **_race_at_reference_accuracy(field, ref, normals_by, ang, "ang_deg", repeats)}
 
 
 # --------------------------------------------------------------------------- (d)
@@ -263,7 +269,8 @@ def curvature_versus_reference(field: HybridField, pts: torch.Tensor, gt_mean: n
     def rre(v: torch.Tensor) -> float:
         return curvature_metrics(v.double().numpy(), gt_mean)["rre_mean"]
 
-    return {"queries": len(pts), "degree": 2, **_race_at_reference_accuracy(field, mean_h, rre, "rre_mean", repeats)}
+    race = _race_at_reference_accuracy(field, _reference(field), mean_h, rre, "rre_mean", repeats)
+    return {"queries": len(pts), "degree": 2, **race}
 
 
 # --------------------------------------------------------------------------- (c)
@@ -275,22 +282,14 @@ _MEMORY_SCRIPT = textwrap.dedent(
     sys.path.insert(0, {bench!r})
     from operator_speed import make_field
     from pathlib import Path
+    from common import proc_status as status, reset_peak_rss
     from hnf_cli.operators import gradient
-
-    def status(key):
-        with open("/proc/self/status") as f:
-            return next(int(line.split()[1]) for line in f if line.startswith(key + ":"))
 
     field, source, _ = make_field(Path({ckpt!r}) if {ckpt!r} else None)
     g = torch.Generator().manual_seed(0)
     pts = torch.rand({n}, 3, generator=g) * 1.8 - 0.9
     load_peak, before = status("VmHWM"), status("VmRSS")
-    try:  # reset the high-water mark, so VmHWM below is the operator's peak alone
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        reset = True
-    except OSError:
-        reset = False
+    reset = reset_peak_rss()  # reset the high-water mark, so VmHWM below is the operator's peak alone
     start = time.perf_counter()
     out = gradient(field, pts, "polyfit", sigma={sigma}, k={k})
     seconds = time.perf_counter() - start
@@ -343,6 +342,28 @@ def _compiled_lines(part: dict) -> list[str]:
             "first run (not in the timings)."]
 
 
+def _versus_markdown(part: dict, heading: str, metric: str, column: str, fmt: str) -> list[str]:
+    """Lines of part (b) or (d): the k trials, the timed set-ups and the speedups."""
+    n = part["names"]
+    lines = ["", heading, "", f"| k | sampler | {column} | vs iid k=256 | within 3% |", "|---|---|---|---|---|",
+             f"| 256 | iid | {part[f'iid256_{metric}']:{fmt}} | 1.000 | - |"]
+    for r in part["trials"]:
+        lines.append(f"| {r['k']} | {r['sampler']} | {r[metric]:{fmt}} | {r['relative']:.4f} | "
+                     f"{'yes' if r['qualifies'] else 'no'} |")
+    lines += ["", f"| set-up | {column} | median time (s) | runs (s) |", "|---|---|---|---|"]
+    errors = {n["reference"]: part[f"reference_{metric}"], n["hnf_iid"]: part[f"iid256_{metric}"],
+              n["hnf_fast"]: part[f"chosen_{metric}"], n.get("hnf_compiled"): part.get(f"compiled_{metric}")}
+    for name, ts in part["times"].items():
+        lines.append(f"| {name} | {errors[name]:{fmt}} | {part['median_seconds'][name]:.2f} | "
+                     f"{', '.join(f'{t:.2f}' for t in ts)} |")
+    lines += ["", f"Speedup {n['reference']} -> {n['hnf_fast']}: **{part['speedup']:.2f}x** (ratio of medians; "
+              f"median of per-round ratios {part['speedup_median_of_rounds']:.2f}x) = faster field "
+              f"{part['field_speedup']:.2f}x x fewer samples {part['sample_speedup']:.2f}x. "
+              f"Target >= 5x. Accuracy criterion met: {'yes' if part['claim_holds_accuracy'] else 'NO'}.",
+              *_compiled_lines(part)]
+    return lines
+
+
 def markdown(result: dict) -> str:
     meta = result["meta"]
     lines = [f"Operator speed, torch threads: {meta['threads']}, torch {meta['torch']} ({meta['date']}); "
@@ -363,49 +384,19 @@ def markdown(result: dict) -> str:
                          f"| {r['overhead_seconds']:.3f} | {r['ratio_from_overhead']:.3f} |")
     b = result.get("versus_reference")
     if b is not None:
-        n = b["names"]
-        lines += ["", f"(b) Normals at the accuracy of the authors' set-up{_carried(b)}: {b['queries']} bunny surface "
-                  f"points, sigma = {b['sigma']:g}, linear fit. Accuracy criterion: mean angle within 3% of iid "
-                  f"k = 256 ({b['iid256_ang_deg']:.3f} deg; <= {b['tolerance'] * b['iid256_ang_deg']:.3f} deg).", "",
-                  "| k | sampler | Ang (deg) | vs iid k=256 | within 3% |", "|---|---|---|---|---|",
-                  f"| 256 | iid | {b['iid256_ang_deg']:.3f} | 1.000 | - |"]
-        for r in b["trials"]:
-            lines.append(f"| {r['k']} | {r['sampler']} | {r['ang_deg']:.3f} | {r['relative']:.4f} | "
-                         f"{'yes' if r['qualifies'] else 'no'} |")
-        lines += ["", "| set-up | Ang (deg) | median time (s) | runs (s) |", "|---|---|---|---|"]
-        angs = {n["reference"]: b["reference_ang_deg"], n["hnf_iid"]: b["iid256_ang_deg"],
-                n["hnf_fast"]: b["chosen_ang_deg"], n.get("hnf_compiled"): b.get("compiled_ang_deg")}
-        for name, ts in b["times"].items():
-            lines.append(f"| {name} | {angs[name]:.3f} | {b['median_seconds'][name]:.2f} | "
-                         f"{', '.join(f'{t:.2f}' for t in ts)} |")
-        lines += ["", f"Speedup {n['reference']} -> {n['hnf_fast']}: **{b['speedup']:.2f}x** (ratio of medians; "
-                  f"median of per-round ratios {b['speedup_median_of_rounds']:.2f}x) = faster field "
-                  f"{b['field_speedup']:.2f}x x fewer samples {b['sample_speedup']:.2f}x. "
-                  f"Target >= 5x. Accuracy criterion met: {'yes' if b['claim_holds_accuracy'] else 'NO'}.",
-                  *_compiled_lines(b)]
+        lines += _versus_markdown(
+            b, f"(b) Normals at the accuracy of the authors' set-up{_carried(b)}: {b['queries']} bunny surface "
+            f"points, sigma = {b['sigma']:g}, linear fit. Accuracy criterion: mean angle within 3% of iid "
+            f"k = 256 ({b['iid256_ang_deg']:.3f} deg; <= {b['tolerance'] * b['iid256_ang_deg']:.3f} deg).",
+            "ang_deg", "Ang (deg)", ".3f")
     d = result.get("curvature_versus_reference")
     if d is not None:
-        n = d["names"]
-        lines += ["", f"(d) Mean curvature at the accuracy of the authors' set-up{_carried(d)}: {d['queries']} bunny "
-                  f"surface points, sigma = {d['sigma']:g}, quadratic fit, mean RRE against the cotangent mean "
-                  f"curvature (normalised frame). Criterion: RRE within 3% of iid k = 256 "
-                  f"({d['iid256_rre_mean']:.4f}; <= {d['tolerance'] * d['iid256_rre_mean']:.4f}).", "",
-                  "| k | sampler | RRE | vs iid k=256 | within 3% |", "|---|---|---|---|---|",
-                  f"| 256 | iid | {d['iid256_rre_mean']:.4f} | 1.000 | - |"]
-        for r in d["trials"]:
-            lines.append(f"| {r['k']} | {r['sampler']} | {r['rre_mean']:.4f} | {r['relative']:.4f} | "
-                         f"{'yes' if r['qualifies'] else 'no'} |")
-        lines += ["", "| set-up | RRE | median time (s) | runs (s) |", "|---|---|---|---|"]
-        errs = {n["reference"]: d["reference_rre_mean"], n["hnf_iid"]: d["iid256_rre_mean"],
-                n["hnf_fast"]: d["chosen_rre_mean"], n.get("hnf_compiled"): d.get("compiled_rre_mean")}
-        for name, ts in d["times"].items():
-            lines.append(f"| {name} | {errs[name]:.4f} | {d['median_seconds'][name]:.2f} | "
-                         f"{', '.join(f'{t:.2f}' for t in ts)} |")
-        lines += ["", f"Speedup {n['reference']} -> {n['hnf_fast']}: **{d['speedup']:.2f}x** (ratio of medians; "
-                  f"median of per-round ratios {d['speedup_median_of_rounds']:.2f}x) = faster field "
-                  f"{d['field_speedup']:.2f}x x fewer samples {d['sample_speedup']:.2f}x. "
-                  f"Target >= 5x. Accuracy criterion met: {'yes' if d['claim_holds_accuracy'] else 'NO'}.",
-                  *_compiled_lines(d)]
+        lines += _versus_markdown(
+            d, f"(d) Mean curvature at the accuracy of the authors' set-up{_carried(d)}: {d['queries']} bunny "
+            f"surface points, sigma = {d['sigma']:g}, quadratic fit, mean RRE against the cotangent mean "
+            f"curvature (normalised frame). Criterion: RRE within 3% of iid k = 256 "
+            f"({d['iid256_rre_mean']:.4f}; <= {d['tolerance'] * d['iid256_rre_mean']:.4f}).",
+            "rre_mean", "RRE", ".4f")
     c = result.get("memory")
     if c:
         rows = c["runs"]
@@ -434,9 +425,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="parts to run (a,b,c,d); the others are carried over from an existing <out>.json")
     parser.add_argument("--skip-memory", action="store_true", help="same as leaving c out of --parts")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/operator_speed"))
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch intra-op threads (default: torch's). On a CPU shared with other jobs, 1 thread "
-                        "gives far steadier timings: 2 threads competing for 2 busy cores lose 3-6x to descheduling")
+    parser.add_argument("--threads", type=int, default=None, help=THREADS_HELP)
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -491,11 +480,7 @@ def main(argv: list[str] | None = None) -> None:
                       "machine": platform.processor() or platform.machine(), "date": date,
                       "parts": ",".join(sorted(parts)), "total_seconds": time.perf_counter() - t0,
                       "quick": bool(args.quick)}
-    text = markdown(result)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(result, indent=2))
-    args.out.with_suffix(".md").write_text(text + "\n")
-    print(text)
+    write_report(args.out, result, markdown(result))
 
 
 if __name__ == "__main__":
