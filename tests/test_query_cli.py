@@ -212,3 +212,19 @@ def test_bad_checkpoints_and_outputs(tmp_path, capsys, sphere_ckpt):
     assert_one_line_error(code, err, 2, "quantity")
     code, _, err = run_cli(["curvature", sphere_ckpt, "-o", tmp_path / "c.h5", "-m", "gad", "--quiet"], capsys)
     assert_one_line_error(code, err, 2, "method")
+
+
+def test_field_without_surface_is_a_one_line_error(tmp_path, capsys):
+    """`hnf normals` without --points on a field that is positive everywhere: the level-set
+    search gives up with one line and exit 1, and writes nothing."""
+    torch.manual_seed(0)
+    field = HybridField(small_config("dense"))
+    with torch.no_grad():
+        field.mlp[-1].bias.fill_(5.0)  # the tiny random weights cannot bring it down to 0
+    path = tmp_path / "no-surface.ckpt"
+    save_checkpoint(Checkpoint(field=field, center=[0.0, 0.0, 0.0], scale=1.0,
+                               source={"kind": "mesh", "path": "x.obj", "sha256": "0" * 64}), path)
+    out = tmp_path / "n.h5"
+    code, _, err = run_cli(["normals", path, "-o", out, "--quiet"], capsys)
+    assert_one_line_error(code, err, 1, "zero level set")
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["no-surface.ckpt"]
