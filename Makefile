@@ -54,6 +54,7 @@ BENCH_SAMPLES_OPTS  := --quick
 BENCH_MEMORY_OPTS   := --quick
 BENCH_E2E_OPTS      := --quick --checkpoint $(BENCH_CKPT) --workdir $(RUNS)/bench-e2e-quick
 BENCH_E2E_DEP       := $(BENCH_CKPT_DEP)
+BENCH_COMPILE_OPTS  := --quick --n 4096 --points 4096 --repeats 3 --workdir $(RUNS)/bench-compile-quick
 BENCH_SUMMARY_OPTS  := --quick
 else
 BENCH_RESULTS       := benchmarks/results
@@ -64,12 +65,13 @@ BENCH_SAMPLES_OPTS  :=
 BENCH_MEMORY_OPTS   :=
 BENCH_E2E_OPTS      := --workdir $(RUNS)/bench-e2e
 BENCH_E2E_DEP       :=
+BENCH_COMPILE_OPTS  := --workdir $(RUNS)/bench-compile
 BENCH_SUMMARY_OPTS  :=
 endif
 
-.PHONY: bench-samples bench-memory bench-end-to-end bench-summary
+.PHONY: bench-samples bench-memory bench-end-to-end bench-compile bench-summary
 
-bench: bench-fields bench-operators bench-samples bench-memory bench-end-to-end
+bench: bench-fields bench-operators bench-samples bench-memory bench-end-to-end bench-compile
 	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)
 
 bench-fields:
@@ -92,6 +94,13 @@ bench-memory: $(BENCH_CKPT_DEP)
 # the full run trains its own field with `hnf train` defaults (the figure includes training)
 bench-end-to-end: $(BENCH_E2E_DEP)
 	$(BENCH_PY) benchmarks/bench_end_to_end.py --mesh $(BENCH_MESH) --out $(BENCH_RESULTS)/end_to_end $(BENCH_E2E_OPTS)
+
+## bench-compile: --compile vs eager with the threads a user gets by default and with one
+## (each in a child process, whatever BENCH_THREADS says); the summary fails when compiled
+## is slower than eager at the default setting
+bench-compile: $(BENCH_CKPT_DEP)
+	@mkdir -p $(BENCH_RESULTS)
+	$(BIN)/python benchmarks/bench_compile.py --checkpoint $(BENCH_CKPT) --out $(BENCH_RESULTS)/compile $(BENCH_COMPILE_OPTS)
 
 bench-summary:
 	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)

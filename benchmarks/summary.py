@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -28,12 +29,14 @@ INPUTS = {
     "samples": ("samples.json", "bench_samples.py (make bench-samples)"),
     "memory": ("memory.json", "bench_memory.py (make bench-memory)"),
     "end_to_end": ("end_to_end.json", "bench_end_to_end.py (make bench-end-to-end)"),
+    "compile": ("compile.json", "bench_compile.py (make bench-compile)"),
 }
 DETAILS = (("Fields: evaluation, training step, fine-tuning step", "fields"),
            ("Operators: fit overhead, hnf vs the authors' set-up, memory at k = 256", "operator_speed"),
            ("Samples needed (accuracy against k)", "samples"),
            ("Memory at 2^14 and 2^22 queries", "memory"),
            ("End to end", "end_to_end"),
+           ("`--compile` by thread setting", "compile"),
            ("Operator accuracy", "operator_accuracy"))
 NOT_RUN = "not run"
 GPU_NOTE = ("no GPU is lent to this task: nothing in this report ran with `--device cuda`, and no GPU "
@@ -192,10 +195,50 @@ def target_rows(inp: dict[str, dict | None], gpu_note: str = GPU_NOTE, results: 
                          f"{a['peak_ratio_without_io']:.3f} without the N-proportional input points and output "
                          "gradients (12 bytes per query each)"))
 
+    # ---- --compile at the user's default thread setting (a guard: summary.py exits 1 when missed)
+    rows += compile_rows(inp.get("compile"))
+
     # ---- GPU
     rows.append(_row("GPU: everything runs with `--device cuda`, measured by one short script where a GPU is lent",
                      NOT_RUN, NOT_RUN, "-", gpu_note))
     return rows
+
+
+COMPILE_GUARD = "`--compile` at the default thread setting"
+
+
+def compile_rows(data: dict | None) -> list[dict]:
+    """Rows of bench_compile.py: compiled must beat eager where the user sets no thread count."""
+    targets = (f"{COMPILE_GUARD}: field forward faster than eager",
+               f"{COMPILE_GUARD}: `hnf normals --n N` faster than eager",
+               f"{COMPILE_GUARD}: compiled forward faster than compiled with one thread")
+    if data is None:
+        return [_row(t, NOT_RUN, NOT_RUN, "compile.json") for t in targets]
+    by = {r["threads"]: r for r in data["rows"]}
+    default, one = by["default"], by["1"]
+    fwd, fwd1 = default["forward"], one["forward"]
+    normals = default["normals_eager"]["wall_seconds"] / default["normals_compiled"]["wall_seconds"]
+    normals1 = one["normals_eager"]["wall_seconds"] / one["normals_compiled"]["wall_seconds"]
+    n, smoke = data["meta"]["n"], _smoke(data)
+    load = f"load average {data['meta'].get('load_average', '?')} at start"
+    return [
+        _row(targets[0], f"{fwd['ratio']:.2f}x ({fwd['eager_ms']:.1f} vs {fwd['compiled_ms']:.1f} ms, "
+             f"{fwd['threads_used']} threads, {fwd['points']} points)" + smoke, _yes(fwd["ratio"] > 1),
+             "compile.json", f"one thread: {fwd1['ratio']:.2f}x; {load}"),
+        _row(targets[1], f"{normals:.2f}x ({default['normals_eager']['wall_seconds']:.1f} vs "
+             f"{default['normals_compiled']['wall_seconds']:.1f} s, n = {n})" + smoke, _yes(normals > 1),
+             "compile.json", f"one thread: {normals1:.2f}x; compilation included"),
+        _row(targets[2], f"{fwd1['compiled_ms'] / fwd['compiled_ms']:.2f}x ({fwd['compiled_ms']:.1f} ms with "
+             f"{fwd['threads_used']} threads vs {fwd1['compiled_ms']:.1f} ms with one)" + smoke,
+             _yes(fwd["compiled_ms"] < fwd1["compiled_ms"]), "compile.json",
+             "on a shared 2-core machine a second job takes the second core; " + load),
+    ]
+
+
+def guard_failures(report: dict) -> list[str]:
+    """Targets whose miss must fail `make bench` (a regression that would otherwise go unseen)."""
+    return [r["target"] for r in report["targets"] if r["target"].startswith(COMPILE_GUARD) and r["met"] == "NO"
+            and "one thread" not in r["target"]]
 
 
 def input_rows(inp: dict[str, dict | None]) -> list[dict]:
@@ -262,6 +305,10 @@ def main(argv: list[str] | None = None) -> None:
     (args.results / "bench.json").write_text(json.dumps(report, indent=2))
     (args.results / "bench.md").write_text(text)
     print(text.split("\nInputs:")[0])
+    failed = guard_failures(report)
+    if failed:
+        print("\nFAILED (make bench): " + "; ".join(failed), file=sys.stderr)
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

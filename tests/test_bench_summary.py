@@ -113,7 +113,7 @@ def test_main_writes_both_files(summary, tmp_path, capsys):
     _write(tmp_path)
     summary.main(["--results", str(tmp_path)])
     data = json.loads((tmp_path / "bench.json").read_text())
-    assert len(data["targets"]) == 11
+    assert len(data["targets"]) == 14
     assert (tmp_path / "bench.md").read_text().startswith("# Performance report")
     assert "Targets met" in capsys.readouterr().out
 
@@ -146,3 +146,35 @@ def test_compiled_training_step_counts(summary, tmp_path):
     (tmp_path / "fields.json").write_text(json.dumps(fields))
     row = next(r for r in summary.build(tmp_path)["targets"] if r["target"].startswith("Training step"))
     assert row["met"] == "NO"
+
+
+def _compile_result(default_ratio: float, normals_default: tuple[float, float]) -> dict:
+    def forward(eager_ms, compiled_ms, threads):
+        return {"threads_used": threads, "points": 16384, "eager_ms": eager_ms, "compiled_ms": compiled_ms,
+                "ratio": eager_ms / compiled_ms}
+    return {"meta": {"date": "d", "n": 65536, "load_average": 0.1, "threads": "default and 1"},
+            "rows": [{"threads": "default", "forward": forward(40.0, 40.0 / default_ratio, 2),
+                      "normals_eager": {"wall_seconds": normals_default[0]},
+                      "normals_compiled": {"wall_seconds": normals_default[1]}},
+                     {"threads": "1", "forward": forward(60.0, 16.0, 1),
+                      "normals_eager": {"wall_seconds": 66.0}, "normals_compiled": {"wall_seconds": 27.0}}]}
+
+
+def test_compile_rows_and_the_guard_that_fails_make_bench(summary, tmp_path, capsys):
+    _write(tmp_path)
+    (tmp_path / "compile.json").write_text(json.dumps(_compile_result(4.0, (50.0, 25.0))))
+    rows = [r for r in summary.build(tmp_path)["targets"] if r["source"] == "compile.json"]
+    assert [r["met"] for r in rows] == ["yes", "yes", "yes"]
+    assert "4.00x" in rows[0]["measured"] and "2.00x" in rows[1]["measured"]
+    summary.main(["--results", str(tmp_path)])  # no guard missed: returns normally
+
+    # the regression of the compile-threads issue: compiled 6x slower than eager at the default setting
+    (tmp_path / "compile.json").write_text(json.dumps(_compile_result(1 / 6, (54.0, 430.0))))
+    report = summary.build(tmp_path)
+    rows = [r for r in report["targets"] if r["source"] == "compile.json"]
+    assert [r["met"] for r in rows] == ["NO", "NO", "NO"]
+    assert len(summary.guard_failures(report)) == 2
+    with pytest.raises(SystemExit) as exit_info:
+        summary.main(["--results", str(tmp_path)])
+    assert exit_info.value.code == 1
+    assert "FAILED (make bench)" in capsys.readouterr().err

@@ -158,7 +158,26 @@ def interpolate_grid(table: torch.Tensor, coords: torch.Tensor, resolution: int,
     weights = corner_weights(frac).to(table.dtype)
     # int64 for the lookup: index_add_ with int32 indices measured 4.5x slower on CPU
     feats = GatherRows.apply(table, index.long())  # (N, 2^d, F)
+    if torch.compiler.is_compiling():
+        return weighted_corner_sum(weights, feats)
     return torch.bmm(weights.unsqueeze(1), feats).squeeze(1)
+
+
+def weighted_corner_sum(weights: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+    """``sum_c weights[:, c] * feats[:, c]`` written out corner by corner: (N, 2^d), (N, 2^d, F) -> (N, F).
+
+    Used under ``torch.compile`` instead of ``bmm``. Inductor turns a reduction over the
+    2^d corners into a loop nest (points, features, corners) whose feature loop (F = 2)
+    is shorter than one SIMD vector; its parallel-depth heuristic then counts that loop as
+    zero steps and puts the OpenMP region inside the per-point loop, on the 8-corner
+    reduction: one fork/join per point and level. With one thread that costs nothing, with
+    two it made the compiled field 6x slower than eager (2^14 points: 397 ms vs 60 ms).
+    Written out, the sum is a pointwise kernel parallelised over the points.
+    """
+    out = weights[:, 0:1] * feats[:, 0]
+    for c in range(1, weights.shape[1]):
+        out = out + weights[:, c:c + 1] * feats[:, c]
+    return out
 
 
 class MultiResolutionGrid(nn.Module):
