@@ -24,6 +24,7 @@ Conventions
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import warnings
 from pathlib import Path
@@ -336,6 +337,10 @@ def _read_cache(cache_file: Path, settings: dict[str, Any]) -> dict[str, np.ndar
                 stored = stored.decode() if isinstance(stored, bytes) else stored
                 if stored is None or stored != value:
                     return None
+            # shapes first: a crafted cache must not make us read (or inflate) more than n rows
+            if any(not isinstance(f.get(k), h5py.Dataset) or f[k].ndim < 1 or f[k].shape[0] != settings["n_samples"]
+                   or math.prod(f[k].shape[1:]) > 3 for k in _KEYS):
+                return None
             out = {k: np.asarray(f[k][()]) for k in _KEYS}
     except Exception:  # a truncated or foreign file: recompute
         return None

@@ -32,7 +32,8 @@ import torch
 from hnf_cli import __version__
 from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.fields.config import FieldConfig
-from hnf_cli.fields.field import HybridField, NormalizedField
+from hnf_cli.fields.field import HybridField, NormalizedField, field_memory_bytes, parameter_shapes
+from hnf_cli.io.limits import check_allocation, check_torch_archive, memory_budget_bytes
 from hnf_cli.io.outputs import atomic_output
 
 FORMAT_NAME = "hnf-field"
@@ -98,8 +99,16 @@ def save_checkpoint(checkpoint: Checkpoint, path: str | Path, *, force: bool = F
     return hashlib.sha256(data).hexdigest()
 
 
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Checkpoint:
-    """Load and validate an hnf checkpoint; raise :class:`HnfError` with a clear reason."""
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", *,
+                    max_memory_mb: float | None = None) -> Checkpoint:
+    """Load and validate an hnf checkpoint; raise :class:`HnfError` with a clear reason.
+
+    Nothing the file declares is allocated before it is checked: the archive's members
+    (stored, not compressed, within the file's size), the config's sizes
+    (:meth:`FieldConfig.validated`), the field's memory against the budget
+    (``max_memory_mb``, else :func:`hnf_cli.io.limits.memory_budget_bytes`'s default) and
+    every weight's shape against the config.
+    """
     path = Path(path)
     recreate = "re-create it with `hnf train` (or `hnf finetune`)"
     if not path.exists():
@@ -111,6 +120,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Che
     if not zipfile.is_zipfile(path):
         raise HnfError(f"{path} is not an hnf checkpoint (not a torch zip archive; corrupt or truncated?); "
                        f"{recreate}")
+    budget = memory_budget_bytes(max_memory_mb)
+    check_torch_archive(path, budget, "checkpoint", recreate)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
@@ -131,6 +142,13 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Che
                        f"({FORMAT_VERSION}); upgrade hnf")
     try:
         config = FieldConfig.from_dict(data["config"])
+        check_allocation(f"checkpoint {path}: field {_describe(config)}", field_memory_bytes(config), budget,
+                         "a corrupt or crafted config? "
+                         f"{recreate}, or raise the budget (HNF_MAX_MEMORY_MB, or --max-memory where a command has it)")
+        mismatch = _weights_mismatch(data["state_dict"], parameter_shapes(config))
+        if mismatch:
+            raise HnfError(f"checkpoint {path} is damaged: its weights do not match its field config "
+                           f"({config.arch}: {mismatch}); {recreate}")
         module = HybridField(config)
         try:
             module.load_state_dict(data["state_dict"])
@@ -159,6 +177,33 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Che
     return Checkpoint(field=module, center=center, scale=scale, source=data.get("source") or {},
                       training=data.get("training") or {}, parent=data.get("parent"),
                       sha256=file_sha256(path))
+
+
+def _describe(config: FieldConfig) -> str:
+    if config.arch == "triplane":
+        return f"triplane {config.max_res}^2 x {config.features}"
+    size = f", 2^{config.log2_table_size} rows" if config.arch == "ngp" else ""
+    return (f"{config.arch} {config.levels} levels x {config.features} features, resolution "
+            f"{config.min_res}..{config.max_res}{size}, MLP {config.layers} x {config.hidden}")
+
+
+def _weights_mismatch(state: Any, expected: dict[str, torch.Size]) -> str | None:
+    """What differs between a file's state dict and the config's weight shapes, or None."""
+    if not isinstance(state, dict):
+        return "the weights are not a name -> tensor table"
+    missing = sorted(set(expected) - set(state))
+    extra = sorted(set(state) - set(expected))
+    if missing or extra:
+        return f"missing {missing[:3]}, unexpected {extra[:3]}"
+    for name, shape in expected.items():
+        value = state[name]
+        if not isinstance(value, torch.Tensor):
+            return f"{name} is not a tensor"
+        if value.shape != shape:
+            return f"{name} has shape {tuple(value.shape)}, the config needs {tuple(shape)}"
+        if not value.is_floating_point():
+            return f"{name} holds {value.dtype}, not floats"
+    return None
 
 
 def _reason(exc: BaseException) -> str:

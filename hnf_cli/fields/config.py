@@ -10,6 +10,18 @@ from hnf_cli.errors import HnfUsageError
 
 ARCHITECTURES = ("ngp", "dense", "triplane")
 
+SIZE_LIMITS = {
+    "out_dim": 1024,
+    "levels": 64,
+    "features": 1024,
+    "min_res": 2**24,
+    "max_res": 2**24,
+    "hidden": 16384,
+    "layers": 64,
+}
+"""Upper bound of each integer size of a :class:`FieldConfig` (far above any real field:
+Instant NGP uses 16 levels of 2 features, resolutions up to a few thousand, 64-wide MLPs)."""
+
 
 @dataclass(frozen=True)
 class FieldConfig:
@@ -59,14 +71,26 @@ class FieldConfig:
         return replace(base, **overrides).validated()
 
     def validated(self) -> FieldConfig:
-        """Return self after checking every value; raise HnfUsageError otherwise."""
-        if self.arch not in ARCHITECTURES:
+        """Return self after checking every value; raise HnfUsageError otherwise.
+
+        Sizes are checked against :data:`SIZE_LIMITS` too, so a crafted config cannot make
+        anything allocate or loop without bound; the memory of the whole field is checked
+        separately against a budget (:func:`hnf_cli.fields.field.field_memory_bytes`).
+        """
+        if not isinstance(self.arch, str) or self.arch not in ARCHITECTURES:
             raise HnfUsageError(f"unknown architecture {self.arch!r}; choose one of {', '.join(ARCHITECTURES)}")
         if self.dim not in (2, 3):
             raise HnfUsageError(f"field dimension must be 2 or 3, got {self.dim}")
-        for name in ("out_dim", "levels", "features", "min_res", "max_res", "hidden", "layers"):
-            if getattr(self, name) < 1:
-                raise HnfUsageError(f"field setting {name} must be positive, got {getattr(self, name)}")
+        for name in ("dim", "log2_table_size", *SIZE_LIMITS):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise HnfUsageError(f"field setting {name} must be an integer, got {value!r}")
+        for name, limit in SIZE_LIMITS.items():
+            if not 1 <= getattr(self, name) <= limit:
+                raise HnfUsageError(f"field setting {name} must be in 1..{limit}, got {getattr(self, name)}")
+        if isinstance(self.init_scale, bool) or not isinstance(self.init_scale, (int, float)) or not (
+                math.isfinite(self.init_scale) and self.init_scale >= 0):
+            raise HnfUsageError(f"field setting init_scale must be a finite number >= 0, got {self.init_scale!r}")
         if self.arch != "triplane" and self.max_res < self.min_res:
             raise HnfUsageError(f"max_res ({self.max_res}) must be >= min_res ({self.min_res})")
         if not 4 <= self.log2_table_size <= 30:

@@ -190,17 +190,11 @@ class MultiResolutionGrid(nn.Module):
         super().__init__()
         self.dim = config.dim
         self.resolutions = config.resolutions()
-        table_size = 2**config.log2_table_size
-        self.table_sizes: list[int | None] = []
-        tables = []
-        for res in self.resolutions:
-            vertices = (res + 1) ** config.dim
-            hashed = config.arch == "ngp" and vertices > table_size
-            self.table_sizes.append(table_size if hashed else None)
-            rows = table_size if hashed else vertices
-            init = torch.empty(rows, config.features).uniform_(-config.init_scale, config.init_scale)
-            tables.append(nn.Parameter(init))
-        self.tables = nn.ParameterList(tables)
+        self.table_sizes: list[int | None] = [rows if hashed else None for rows, hashed in grid_tables(config)]
+        self.tables = nn.ParameterList([
+            nn.Parameter(torch.empty(rows, config.features).uniform_(-config.init_scale, config.init_scale))
+            for rows, _ in grid_tables(config)
+        ])
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         feats = [interpolate_grid(table, points, res, size)
@@ -220,10 +214,9 @@ class TriPlane(nn.Module):
         super().__init__()
         self.resolution = config.max_res - 1  # max_res texels per side = max_res - 1 cells
         self.axes = self.PLANES_3D if config.dim == 3 else ((0, 1),)
-        rows = config.max_res**2
         self.planes = nn.ParameterList([
             nn.Parameter(torch.empty(rows, config.features).uniform_(-config.init_scale, config.init_scale))
-            for _ in self.axes
+            for rows, _ in grid_tables(config)
         ])
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
@@ -232,6 +225,24 @@ class TriPlane(nn.Module):
             feat = interpolate_grid(plane, points[:, list(axes)], self.resolution, None)
             out = feat if out is None else out + feat
         return out
+
+
+def grid_tables(config: FieldConfig) -> list[tuple[int, bool]]:
+    """(rows, hashed) of each feature table of the encoding, from the config alone.
+
+    ngp/dense: one table per level, (N_l + 1)^m vertex rows, or 2^log2_table_size hashed
+    rows when an ngp level has more vertices; triplane: one max_res^2 table per plane.
+    Plain Python integers, so a huge config is sized without allocating or overflowing.
+    """
+    if config.arch == "triplane":
+        return [(config.max_res**2, False)] * (3 if config.dim == 3 else 1)
+    table_size = 2**config.log2_table_size
+    tables = []
+    for res in config.resolutions():
+        vertices = (res + 1) ** config.dim
+        hashed = config.arch == "ngp" and vertices > table_size
+        tables.append((table_size if hashed else vertices, hashed))
+    return tables
 
 
 def build_encoding(config: FieldConfig) -> nn.Module:

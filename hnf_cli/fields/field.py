@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from hnf_cli.fields.config import FieldConfig
-from hnf_cli.fields.encodings import build_encoding
+from hnf_cli.fields.encodings import build_encoding, grid_tables
 
 
 class HybridField(nn.Module):
@@ -37,6 +37,33 @@ class HybridField(nn.Module):
 
     def mlp_parameters(self) -> list[nn.Parameter]:
         return list(self.mlp.parameters())
+
+
+def field_memory_bytes(config: FieldConfig) -> int:
+    """Bytes of float32 weights that ``HybridField(config)`` allocates (grid tables + MLP).
+
+    Computed from the config alone (no allocation), so any config can be sized before it
+    is built.
+
+    >>> field_memory_bytes(FieldConfig())  # the default hash grid: mostly 16 x 2^19 x 2 floats
+    48816748
+    """
+    grid = sum(rows for rows, _ in grid_tables(config)) * config.features
+    widths = [config.encoding_width] + [config.hidden] * config.layers + [config.out_dim]
+    mlp = sum(fan_in * fan_out + fan_out for fan_in, fan_out in zip(widths[:-1], widths[1:]))
+    return 4 * (grid + mlp)
+
+
+def parameter_shapes(config: FieldConfig) -> dict[str, torch.Size]:
+    """Name -> shape of every weight of ``HybridField(config)``, built on the ``meta``
+    device (shapes only, no storage). Size the config with :func:`field_memory_bytes` first.
+
+    >>> parameter_shapes(FieldConfig(arch="dense", levels=1, min_res=4, max_res=4))["encoding.tables.0"]
+    torch.Size([125, 2])
+    """
+    with torch.device("meta"):
+        module = HybridField(config)
+    return {name: value.shape for name, value in module.state_dict().items()}
 
 
 class NormalizedField(nn.Module):

@@ -24,6 +24,7 @@ checkpoint or mesh).
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import TextIO
@@ -31,6 +32,7 @@ from typing import TextIO
 import numpy as np
 
 from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.io.limits import check_allocation, memory_budget_bytes
 
 __all__ = [
     "MESH_EXTENSIONS",
@@ -239,7 +241,23 @@ def _read_mesh_vertices(path: Path, dim: int) -> np.ndarray:
     return vertices.reshape(-1, 3) if vertices.size == 0 else vertices
 
 
+def _check_declared_size(path: Path, shape: tuple[int, ...]) -> None:
+    """Refuse a point file whose declared array would not fit the memory budget as float64."""
+    check_allocation(f"points file {path} (declared shape {shape})", 8 * math.prod(shape), memory_budget_bytes(),
+                     "use fewer points per file, or raise the budget with HNF_MAX_MEMORY_MB")
+
+
 def _read_npy(path: Path) -> np.ndarray:
+    try:
+        # the header alone first: its shape is checked before the data is read
+        with open(path, "rb") as handle:
+            version = np.lib.format.read_magic(handle)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape = read_header(handle)[0]
+    except (OSError, ValueError, EOFError):
+        shape = ()  # np.load below reports what is wrong with the file
+    _check_declared_size(path, tuple(shape))
     try:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
@@ -258,6 +276,7 @@ def _read_hdf5(path: Path) -> np.ndarray:
     try:
         with h5py.File(path, "r") as f:
             if "points" in f and isinstance(f["points"], h5py.Dataset):
+                _check_declared_size(path, f["points"].shape)
                 arr = f["points"][()]
             else:
                 found: list[tuple[str, tuple[int, ...]]] = []
@@ -273,6 +292,7 @@ def _read_hdf5(path: Path) -> np.ndarray:
                         f"{path}: no dataset named 'points' and {len(found)} 2D "
                         f"datasets ({listing}); store the points as dataset 'points'"
                     )
+                _check_declared_size(path, found[0][1])
                 arr = f[found[0][0]][()]
     except HnfError:
         raise

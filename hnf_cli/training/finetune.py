@@ -671,7 +671,7 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
                    else ad_normal_error(frozen, selection, config.curve_points)["ang_deg"])
     setup_seconds = time.perf_counter() - started
 
-    from hnf_cli.training.resume import load_resume_state, save_resume_state
+    from hnf_cli.training.resume import check_resumed_weights, load_resume_state, save_resume_state
 
     members: list[MemberSummary] = []
     best_field: torch.nn.Module | None = None
@@ -685,6 +685,7 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         best_index = saved["best_index"]
         if saved["best_state"] is not None:
             best_field = copy.deepcopy(frozen)
+            check_resumed_weights(saved["best_state"], best_field, state_path)
             best_field.load_state_dict(saved["best_state"])
 
     def saver(member_state: dict[str, Any]) -> None:

@@ -19,9 +19,10 @@ from typing import Any
 import torch
 
 from hnf_cli.errors import HnfError
+from hnf_cli.io.limits import check_torch_archive, memory_budget_bytes
 
-__all__ = ["RESUME_FORMAT", "RESUME_VERSION", "load_resume_state", "remove_resume_state", "resume_path",
-           "save_resume_state"]
+__all__ = ["RESUME_FORMAT", "RESUME_VERSION", "check_resumed_weights", "load_resume_state", "remove_resume_state",
+           "resume_path", "save_resume_state"]
 
 RESUME_FORMAT = "hnf-resume"
 RESUME_VERSION = 1
@@ -72,6 +73,7 @@ def load_resume_state(path: str | Path, job: str, settings: dict[str, Any]) -> d
     path = Path(path)
     if not path.exists():
         return None
+    check_torch_archive(path, memory_budget_bytes(), "resume state", "delete it to start over")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same message
@@ -87,6 +89,16 @@ def load_resume_state(path: str | Path, job: str, settings: dict[str, Any]) -> d
         raise HnfError(f"resume state {path} was saved with other settings ({', '.join(differing)}); rerun with "
                        "the same options or delete it to start over")
     return payload["state"]
+
+
+def check_resumed_weights(weights: Any, module: torch.nn.Module, path: str | Path) -> None:
+    """Raise :class:`HnfError` unless ``weights`` has exactly ``module``'s names and shapes."""
+    expected = {name: value.shape for name, value in module.state_dict().items()}
+    ok = isinstance(weights, dict) and set(weights) == set(expected) and all(
+        isinstance(weights[name], torch.Tensor) and weights[name].shape == shape for name, shape in expected.items())
+    if not ok:
+        raise HnfError(f"resume state {path} holds weights that do not match the field being trained "
+                       "(corrupt or crafted); delete it to start over")
 
 
 def remove_resume_state(path: str | Path) -> None:

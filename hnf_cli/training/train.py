@@ -167,7 +167,7 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
     a ~20 s compilation); the double-backward terms stay eager.
     """
     from hnf_cli.training.losses import eikonal_loss, fd_eikonal_loss, gradient_matching_loss, sdf_mse
-    from hnf_cli.training.resume import load_resume_state, save_resume_state
+    from hnf_cli.training.resume import check_resumed_weights, load_resume_state, save_resume_state
 
     config = config.validated()
     device = next(field.parameters()).device
@@ -192,6 +192,7 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
     job_settings = {"config": asdict(config), **(settings or {})}
     saved = load_resume_state(state_path, "train", job_settings) if state_path is not None else None
     if saved is not None:
+        check_resumed_weights(saved["field"], field, state_path)
         field.load_state_dict(saved["field"])
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])

@@ -1,0 +1,115 @@
+"""Bounds on what a file may make hnf allocate, checked before anything is allocated.
+
+Every reader of a file that declares sizes (checkpoints, resume states, the
+ground-truth cache, point files) compares what the file would cost in memory with a
+budget first, so that a crafted or corrupt file gives a one-line error instead of
+exhausting the machine's memory (the kernel's OOM killer can take other processes
+with it).
+
+The budget is ``--max-memory`` (MB) where a command has it; otherwise
+:data:`DEFAULT_BUDGET_FRACTION` of this machine's RAM, at most
+:data:`DEFAULT_BUDGET_CAP_MB`. The environment variable ``HNF_MAX_MEMORY_MB`` overrides
+that default (for a shared machine or a container whose limit the OS does not report).
+
+Torch archives (``torch.save`` zip files) are only read when every member is stored
+uncompressed, as ``torch.save`` writes them: a compressed member could inflate a small
+file into gigabytes (a decompression bomb), and the uncompressed sizes of stored
+members are bounded by the file's own size.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import zipfile
+from pathlib import Path
+
+from hnf_cli.errors import HnfError, HnfUsageError
+
+__all__ = ["DEFAULT_BUDGET_CAP_MB", "DEFAULT_BUDGET_FRACTION", "MAX_PICKLE_BYTES", "check_allocation",
+           "check_torch_archive", "memory_budget_bytes", "physical_memory_bytes"]
+
+DEFAULT_BUDGET_FRACTION = 0.5
+"""Share of physical memory one hnf process may allocate for what a file declares."""
+DEFAULT_BUDGET_CAP_MB = 16384.0
+"""Upper bound of the default budget, in MB (2^20 bytes)."""
+MAX_PICKLE_BYTES = 64 * 2**20
+"""Largest ``data.pkl`` member accepted in a torch archive (hnf's are a few kB)."""
+BUDGET_ENV = "HNF_MAX_MEMORY_MB"
+
+
+def physical_memory_bytes() -> int | None:
+    """Total RAM of this machine, or None where the OS does not say."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def memory_budget_bytes(max_memory_mb: float | None = None) -> int:
+    """The allocation budget in bytes: ``max_memory_mb`` if given, else the default.
+
+    >>> memory_budget_bytes(512)
+    536870912
+    """
+    if max_memory_mb is None:
+        env = os.environ.get(BUDGET_ENV)
+        if env:
+            try:
+                max_memory_mb = float(env)
+            except ValueError:
+                raise HnfUsageError(f"{BUDGET_ENV}={env!r} is not a number of MB") from None
+            if not (max_memory_mb > 0 and math.isfinite(max_memory_mb)):
+                raise HnfUsageError(f"{BUDGET_ENV} must be a positive number of MB, got {env!r}")
+    if max_memory_mb is not None:
+        return int(max_memory_mb * 2**20)
+    total = physical_memory_bytes()
+    cap = int(DEFAULT_BUDGET_CAP_MB * 2**20)
+    return cap if total is None else min(cap, int(total * DEFAULT_BUDGET_FRACTION))
+
+
+def check_allocation(what: str, need_bytes: float, budget_bytes: int, fix: str) -> None:
+    """Raise :class:`HnfError` when ``need_bytes`` exceeds ``budget_bytes``.
+
+    ``what`` names the thing (``"checkpoint x.ckpt: field ngp"``), ``fix`` says what to do.
+    """
+    if need_bytes > budget_bytes:
+        raise HnfError(f"{what} would need {_size(need_bytes)} of memory, over the budget of {_size(budget_bytes)}; "
+                       f"{fix}")
+
+
+def check_torch_archive(path: str | Path, budget_bytes: int, what: str, fix: str) -> None:
+    """Check a ``torch.save`` zip archive's members before ``torch.load`` reads them.
+
+    Refuses (with :class:`HnfError`) a file that is not a zip archive, a compressed
+    member (``torch.save`` stores members uncompressed; a compressed one could inflate
+    without bound), a pickle over :data:`MAX_PICKLE_BYTES` and members whose declared
+    sizes add up to more than the file itself or than ``budget_bytes``.
+    """
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = archive.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise HnfError(f"{what} {path} is unreadable (not a torch zip archive: {exc}); {fix}") from None
+    on_disk = path.stat().st_size
+    total = 0
+    for member in members:
+        if member.compress_type != zipfile.ZIP_STORED:
+            raise HnfError(f"{what} {path} has a compressed member ({member.filename}); torch.save never writes "
+                           f"one, so the file was not made by hnf and was not loaded; {fix}")
+        if member.filename.endswith(".pkl") and member.file_size > MAX_PICKLE_BYTES:
+            raise HnfError(f"{what} {path} declares a {_size(member.file_size)} pickle "
+                           f"({member.filename}), far larger than any hnf file; {fix}")
+        total += member.file_size
+    if total > on_disk:
+        raise HnfError(f"{what} {path} declares {_size(total)} of content in a {_size(on_disk)} file "
+                       f"(corrupt or crafted); {fix}")
+    check_allocation(f"{what} {path}", total, budget_bytes, fix)
+
+
+def _size(nbytes: float) -> str:
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("kiB", 2**10)):
+        if nbytes >= scale:
+            return f"{nbytes / scale:,.1f} {unit}"
+    return f"{int(nbytes)} bytes"

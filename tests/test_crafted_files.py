@@ -1,0 +1,234 @@
+"""Crafted and corrupt files must be refused before they allocate (issue: bound every size).
+
+Each case edits a valid checkpoint (or writes a point file) so that one declared size is
+absurd, then runs the real ``hnf`` command in a child process under an address-space
+limit (``resource.setrlimit``): it must exit 1 with one ``error:`` line, no traceback,
+and write nothing. Without the checks these files made the command allocate until the
+kernel's OOM killer ended it.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import resource
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from hnf_cli.errors import HnfError
+from tests.reliability_support import listing, tiny_field
+
+# Address-space limit of the child: torch's import maps about 1.5 GiB of virtual memory;
+# a refused file must not need more than that plus a little.
+CHILD_AS_LIMIT = 4 * 2**30
+BUDGET_MB = "1024"  # HNF_MAX_MEMORY_MB in the child: every crafted field below needs more
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return tiny_field(tmp_path_factory)
+
+
+def _limit_memory() -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (CHILD_AS_LIMIT, CHILD_AS_LIMIT))
+
+
+def run_limited(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HNF_MAX_MEMORY_MB": BUDGET_MB, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "hnf_cli", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=120, preexec_fn=_limit_memory)
+
+
+def assert_refused(result: subprocess.CompletedProcess, *needles: str) -> None:
+    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
+    assert result.returncode == 1, (result.returncode, result.stderr[-2000:])
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def _edited(tiny, folder: Path, name: str, edit) -> Path:
+    data = torch.load(tiny.checkpoint, weights_only=True)
+    edit(data)
+    path = folder / name
+    torch.save(data, path)
+    return path
+
+
+def _config(**values):
+    def edit(data):
+        data["config"].update(values)
+    return edit
+
+
+def _state(key, change):
+    def edit(data):
+        data["state_dict"][key] = change(data["state_dict"][key])
+    return edit
+
+
+CONFIG_CASES = {
+    "levels-100000": (_config(levels=100000), "levels must be in 1..64"),
+    "features-huge": (_config(features=10**6), "features must be in"),
+    "hidden-huge": (_config(hidden=10**6), "hidden must be in"),
+    "layers-huge": (_config(layers=10**5), "layers must be in"),
+    "resolution-huge": (_config(max_res=2**40), "max_res must be in"),
+    "table-2^30": (_config(levels=16, min_res=16, max_res=2048, log2_table_size=30), "over the budget"),
+    "dense-2^24": (_config(arch="dense", min_res=2**24, max_res=2**24), "over the budget"),
+    "mlp-huge": (_config(hidden=16384, layers=64), "over the budget"),
+    "table-2^60": (_config(log2_table_size=60), "log2_table_size must be in 4..30"),
+    "levels-string": (_config(levels="16"), "must be an integer"),
+    "levels-bool": (_config(levels=True), "must be an integer"),
+    "dim-4": (_config(dim=4), "dimension must be 2 or 3"),
+    "init-nan": (_config(init_scale=float("nan")), "init_scale"),
+    "shape-mismatch": (_config(hidden=65), "mlp.0.weight has shape"),
+    "weights-int": (_state("mlp.0.bias", lambda b: b.to(torch.int64)), "not floats"),
+    "weights-list": (_state("mlp.0.bias", lambda b: b.tolist()), "not a tensor"),
+    "weights-missing": (lambda data: data["state_dict"].pop("mlp.0.bias"), "missing"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CONFIG_CASES))
+def test_crafted_checkpoint_is_refused_before_allocating(tiny, tmp_path, case):
+    edit, needle = CONFIG_CASES[case]
+    ckpt = _edited(tiny, tmp_path, f"{case}.ckpt", edit)
+    result = run_limited(["normals", str(ckpt), "--n", "64", "-o", str(tmp_path / "out.h5")], tmp_path)
+    assert_refused(result, needle)
+    assert not (tmp_path / "out.h5").exists()
+
+
+def _rezip(src: Path, dst: Path, compress: int, extra: tuple[str, bytes] | None = None) -> None:
+    """Rewrite a torch archive member by member, with another compression (and an extra member)."""
+    with zipfile.ZipFile(src) as old, zipfile.ZipFile(dst, "w", compression=compress) as new:
+        for info in old.infolist():
+            data = old.read(info.filename)
+            if extra is not None and info.filename.endswith("data.pkl"):
+                new.writestr(info.filename.rsplit("/", 1)[0] + "/" + extra[0], extra[1])
+            new.writestr(info.filename, data)
+
+
+def test_zlib_bomb_checkpoint_is_refused(tiny, tmp_path):
+    # 256 MiB of zeros deflate to about 250 kB: a compressed member is refused unread
+    bomb = tmp_path / "bomb.ckpt"
+    _rezip(tiny.checkpoint, bomb, zipfile.ZIP_DEFLATED, extra=("data/999", bytes(256 * 2**20)))
+    assert bomb.stat().st_size < 2**20
+    result = run_limited(["normals", str(bomb), "--n", "64", "-o", str(tmp_path / "out.h5")], tmp_path)
+    assert_refused(result, "compressed member")
+    assert listing(tmp_path).keys() == {"bomb.ckpt"}
+
+
+def test_truncated_checkpoint_is_refused(tiny, tmp_path):
+    data = tiny.checkpoint.read_bytes()
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(data[: len(data) // 2])
+    result = run_limited(["normals", str(cut), "--n", "64", "-o", str(tmp_path / "out.h5")], tmp_path)
+    assert_refused(result)
+
+
+def test_a_valid_checkpoint_still_runs_under_the_same_limit(tiny, tmp_path):
+    result = run_limited(["normals", str(tiny.checkpoint), "--n", "64", "-o", str(tmp_path / "out.h5"),
+                          "--quiet"], tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    with h5py.File(tmp_path / "out.h5") as f:
+        assert f["normals"].shape == (64, 3)
+
+
+def test_npy_header_declaring_huge_array_is_refused(tiny, tmp_path):
+    huge = tmp_path / "huge.npy"
+    with open(huge, "wb") as handle:
+        np.lib.format.write_array_header_1_0(handle, {"descr": "<f8", "fortran_order": False,
+                                                      "shape": (10**10, 3)})
+        handle.write(bytes(64))
+    result = run_limited(["normals", str(tiny.checkpoint), "--points", str(huge), "-o", str(tmp_path / "o.h5")],
+                         tmp_path)
+    assert_refused(result, "declared shape (10000000000, 3)", "over the budget")
+
+
+def test_compressed_hdf5_points_declaring_huge_array_are_refused(tiny, tmp_path):
+    # a gzip-compressed, never-written dataset: a few kB on disk, 24 GB once read
+    bomb = tmp_path / "bomb.h5"
+    with h5py.File(bomb, "w") as f:
+        f.create_dataset("points", shape=(10**9, 3), dtype="f8", chunks=(2**16, 3), compression="gzip")
+    assert bomb.stat().st_size < 2**20
+    result = run_limited(["normals", str(tiny.checkpoint), "--points", str(bomb), "-o", str(tmp_path / "o.h5")],
+                         tmp_path)
+    assert_refused(result, "over the budget")
+
+
+def test_compressed_resume_state_is_refused(tmp_path):
+    from hnf_cli.training.resume import load_resume_state, save_resume_state
+
+    state = tmp_path / "x.resume"
+    save_resume_state(state, "train", {}, {"step": 1})
+    bomb = tmp_path / "bomb.resume"
+    _rezip(state, bomb, zipfile.ZIP_DEFLATED, extra=("data/999", bytes(16 * 2**20)))
+    with pytest.raises(HnfError, match="compressed member"):
+        load_resume_state(bomb, "train", {})
+
+
+def test_resume_state_with_foreign_weights_is_refused(tmp_path):
+    from hnf_cli.training.resume import check_resumed_weights
+
+    module = torch.nn.Linear(3, 4)
+    check_resumed_weights(module.state_dict(), module, tmp_path / "x.resume")
+    for bad in ({"weight": torch.zeros(4, 3)}, {"weight": torch.zeros(40, 3), "bias": torch.zeros(4)}, [1, 2]):
+        with pytest.raises(HnfError, match="do not match"):
+            check_resumed_weights(bad, module, tmp_path / "x.resume")
+
+
+def test_ground_truth_cache_with_wrong_shapes_is_recomputed(tmp_path):
+    from hnf_cli.evaluation.ground_truth import _KEYS, _read_cache
+
+    settings = {"mesh_sha256": "0" * 64, "n_samples": 8, "seed": 0, "version": 1}
+    cache = tmp_path / "gt.h5"
+    with h5py.File(cache, "w") as f:
+        for key, value in settings.items():
+            f.attrs[key] = value
+        for key in _KEYS:
+            # declared far larger than n_samples, compressed and never written
+            f.create_dataset(key, shape=(10**9, 3), dtype="f8", chunks=(2**16, 3), compression="gzip")
+    assert _read_cache(cache, settings) is None
+
+
+def test_budget_env_must_be_a_positive_number(monkeypatch):
+    from hnf_cli.errors import HnfUsageError
+    from hnf_cli.io.limits import memory_budget_bytes
+
+    monkeypatch.setenv("HNF_MAX_MEMORY_MB", "lots")
+    with pytest.raises(HnfUsageError, match="not a number"):
+        memory_budget_bytes()
+    monkeypatch.setenv("HNF_MAX_MEMORY_MB", "-1")
+    with pytest.raises(HnfUsageError, match="positive"):
+        memory_budget_bytes()
+    monkeypatch.setenv("HNF_MAX_MEMORY_MB", "2")
+    assert memory_budget_bytes() == 2 * 2**20
+    assert memory_budget_bytes(3) == 3 * 2**20
+
+
+def test_field_memory_matches_the_built_module():
+    from hnf_cli.fields.config import FieldConfig
+    from hnf_cli.fields.field import HybridField, field_memory_bytes, parameter_shapes
+
+    for config in (FieldConfig(log2_table_size=12), FieldConfig.preset("dense", max_res=64),
+                   FieldConfig.preset("triplane", max_res=64), FieldConfig.preset("triplane", dim=2, max_res=32),
+                   FieldConfig(dim=2, levels=3, hidden=7, layers=3, out_dim=2, log2_table_size=8)):
+        module = HybridField(config)
+        state = module.state_dict()
+        assert field_memory_bytes(config) == 4 * sum(v.numel() for v in state.values())
+        assert parameter_shapes(config) == {k: v.shape for k, v in state.items()}
+
+
+def test_torch_save_writes_stored_members():
+    # the archive check relies on this: torch.save never compresses
+    buffer = io.BytesIO()
+    torch.save({"x": torch.zeros(1000)}, buffer)
+    with zipfile.ZipFile(buffer) as archive:
+        assert {m.compress_type for m in archive.infolist()} == {zipfile.ZIP_STORED}
