@@ -5,7 +5,16 @@ BIN    := $(VENV)/bin
 RUNS   ?= runs
 MESHES ?= ../shared/meshes
 
-.PHONY: setup demo test lint bench bench-fields bench-operators render table1 table2 image-gradients collisions advection clean
+.PHONY: help setup demo test lint docs bench bench-fields bench-operators render table1 table2 image-gradients collisions advection clean
+
+# `make` alone lists the targets (below) instead of installing anything
+.DEFAULT_GOAL := help
+
+## help: list the targets with their `##` comments (this list)
+help:
+	@awk '/^## [a-z0-9-]+:/ { sub(/^## /, ""); n = index($$0, ":"); \
+	  printf "  %-18s %s\n", substr($$0, 1, n - 1), substr($$0, n + 2); next } \
+	  /^##/ { sub(/^## ?/, ""); printf "  %-18s %s\n", "", $$0 }' $(firstword $(MAKEFILE_LIST))
 
 ## setup: create .venv with the CPU build of torch 2.13.0 and hnf (editable) + test tools
 setup:
@@ -25,8 +34,14 @@ demo:
 test:
 	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(BIN)/python -m pytest -q
 
+## lint: ruff over the code, tests, benchmarks and examples (what CI runs)
 lint:
 	$(BIN)/ruff check hnf_cli tests benchmarks examples
+
+## docs: build the documentation site from docs/*.md into site/ (mkdocs-material);
+## --strict turns a broken link or a page missing from the nav into an error (CI runs it)
+docs:
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet --site-dir site
 
 ## bench: the performance report of issue 6, one part after the other (do not use -j: the
 ## parts time themselves), then $(BENCH_RESULTS)/bench.{md,json} (target | measured | met?).
@@ -72,27 +87,33 @@ endif
 bench: bench-fields bench-operators bench-samples bench-memory bench-end-to-end
 	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)
 
+## bench-fields: part of make bench: field evaluation, training and fine-tuning steps vs the reference field
 bench-fields:
 	@mkdir -p $(BENCH_RESULTS)
 	$(BENCH_FIELDS)
 
+## bench-operators: part of make bench: operator accuracy and speed on the bunny vs the authors' set-up
 bench-operators: $(BENCH_CKPT_DEP)
 	$(BENCH_PY) benchmarks/operator_accuracy.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) \
 	  --out $(BENCH_RESULTS)/operator_accuracy $(BENCH_ACCURACY_OPTS)
 	$(BENCH_PY) benchmarks/operator_speed.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) \
 	  --out $(BENCH_RESULTS)/operator_speed $(BENCH_SPEED_OPTS)
 
+## bench-samples: part of make bench: mean angle error against k for each sampler
 bench-samples: $(BENCH_CKPT_DEP)
 	$(BENCH_PY) benchmarks/bench_samples.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) \
 	  --out $(BENCH_RESULTS)/samples $(BENCH_SAMPLES_OPTS)
 
+## bench-memory: part of make bench: peak RSS at 2^14 and 2^22 queries against --max-memory
 bench-memory: $(BENCH_CKPT_DEP)
 	$(BENCH_PY) benchmarks/bench_memory.py --checkpoint $(BENCH_CKPT) --out $(BENCH_RESULTS)/memory $(BENCH_MEMORY_OPTS)
 
+## bench-end-to-end: part of make bench: hnf train, normals and evaluate on the bunny, timed
 # the full run trains its own field with `hnf train` defaults (the figure includes training)
 bench-end-to-end: $(BENCH_E2E_DEP)
 	$(BENCH_PY) benchmarks/bench_end_to_end.py --mesh $(BENCH_MESH) --out $(BENCH_RESULTS)/end_to_end $(BENCH_E2E_OPTS)
 
+## bench-summary: reassemble benchmarks/results/bench.md from the parts already run
 bench-summary:
 	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)
 
@@ -245,5 +266,6 @@ advection:
 	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python examples/advection.py --out $(RUNS)/advection \
 	  $(ADVECTION_OPTS)
 
+## clean: remove $(RUNS), benchmarks/results, the built site and the pytest cache
 clean:
-	rm -rf $(RUNS) benchmarks/results .pytest_cache
+	rm -rf $(RUNS) benchmarks/results site .pytest_cache
