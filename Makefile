@@ -41,7 +41,7 @@ lint:
 ## docs: build the documentation site from docs/*.md into site/ (mkdocs-material);
 ## --strict turns a broken link or a page missing from the nav into an error (CI runs it)
 docs:
-	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet --site-dir site
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
 ## bench: the performance report of issue 6, one part after the other (do not use -j: the
 ## parts time themselves), then $(BENCH_RESULTS)/bench.{md,json} (target | measured | met?).

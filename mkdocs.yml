@@ -23,3 +23,11 @@ validation:
     unrecognized_links: warn
 nav:
   - Home: index.md
+  - Commands: commands.md
+  - Python API: python-api.md
+  - File formats and frames: formats-and-frames.md
+  - Reproducing the paper: reproducing-the-paper.md
+  - Benchmarks: benchmarks.md
+  - Applications: applications.md
+  - Exit codes: exit-codes.md
+  - Architecture: architecture.md
