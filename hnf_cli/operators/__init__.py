@@ -102,6 +102,18 @@ def gradient(
         Seed of the stochastic methods (default 0: reproducible).
     chunk, max_memory_mb, progress
         Chunking, see :func:`~hnf_cli.operators.engine.run_chunked`.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import gradient
+    >>> sphere = lambda x: x.norm(dim=-1) - 0.5
+    >>> p = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.3, 0.4]])
+    >>> gradient(sphere, p, "fd", h=1e-2).round(decimals=3)
+    tensor([[1.0000, 0.0000, 0.0000],
+            [0.0000, 0.6000, 0.8000]])
+    >>> torch.allclose(gradient(sphere, p, "polyfit", sigma=1e-2), p / 0.5, atol=1e-2)
+    True
     """
     check_points(points)
     chunking = dict(chunk=chunk, max_memory_mb=max_memory_mb, progress=progress)
@@ -196,6 +208,19 @@ def curvature(
         ``(values, gradient)``; the gradient ``(N, m)`` comes from the same fit or
         stencil.  Per chunk only the requested quantity is kept, so memory stays
         bounded for large N.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import curvature
+    >>> sphere = lambda x: x.norm(dim=-1) - 0.5
+    >>> p = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.3, 0.4]])
+    >>> values, g = curvature(sphere, p, "mean", sigma=1e-2)   # quadratic polynomial fit
+    >>> torch.allclose(values, torch.tensor(2.0), atol=0.05)      # 1 / radius
+    True
+    >>> values, g = curvature(sphere, p, "principal", "fd", h=1e-2)
+    >>> values.shape
+    torch.Size([2, 2])
     """
     check_points(points)
     if quantity not in CURVATURE_QUANTITIES:

@@ -77,6 +77,16 @@ def autodiff_gradient(
     -------
     torch.Tensor
         ``(N, m)`` gradient.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import autodiff_gradient
+    >>> sphere = lambda x: x.norm(dim=-1) - 0.5           # any callable is a field
+    >>> p = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.3, 0.4]])
+    >>> autodiff_gradient(sphere, p).round(decimals=4)     # exact here; noisy on hybrid fields
+    tensor([[1.0000, 0.0000, 0.0000],
+            [0.0000, 0.6000, 0.8000]])
     """
     check_points(points)
     if create_graph:
@@ -142,6 +152,17 @@ def autodiff_hessian(
 
     Meaningless on grid fields with ReLU MLPs (their pure second derivatives vanish
     almost everywhere); provided for analytic and smooth fields.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import autodiff_hessian
+    >>> bowl = lambda x: (x**2).sum(-1)
+    >>> gradient, hessian = autodiff_hessian(bowl, torch.tensor([[0.1, 0.2, 0.3]]))
+    >>> gradient.round(decimals=4)
+    tensor([[0.2000, 0.4000, 0.6000]])
+    >>> torch.equal(hessian, 2 * torch.eye(3).expand(1, 3, 3))
+    True
     """
     check_points(points)
     if create_graph:
@@ -185,6 +206,15 @@ def finite_difference_gradient(
     -------
     torch.Tensor
         ``(N, m)`` gradient.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import finite_difference_gradient
+    >>> plane = lambda x: x @ torch.tensor([1.0, 2.0, 3.0])
+    >>> finite_difference_gradient(plane, torch.zeros(2, 3), h=1e-2).round(decimals=4)
+    tensor([[1., 2., 3.],
+            [1., 2., 3.]])
     """
     check_points(points)
     h = _check_h(h)
@@ -275,6 +305,17 @@ def finite_difference_hessian(
     -------
     Derivatives
         ``(N, m)`` gradient and ``(N, m, m)`` symmetric Hessian.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import finite_difference_hessian
+    >>> bowl = lambda x: (x**2).sum(-1)
+    >>> d = finite_difference_hessian(bowl, torch.tensor([[0.1, 0.2, 0.3]]), h=1e-2)
+    >>> d.gradient.round(decimals=4)
+    tensor([[0.2000, 0.4000, 0.6000]])
+    >>> torch.allclose(d.hessian, 2 * torch.eye(3), atol=1e-3)  # exact up to float32 rounding
+    True
     """
     check_points(points)
     h = _check_h(h)
@@ -312,6 +353,15 @@ def gaussian_autodiff_gradient(
     -------
     torch.Tensor
         ``(N, m)`` gradient.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import gaussian_autodiff_gradient
+    >>> plane = lambda x: x @ torch.tensor([1.0, 2.0, 3.0])
+    >>> gaussian_autodiff_gradient(plane, torch.zeros(2, 3), sigma=1e-2, k=64, seed=0).round(decimals=4)
+    tensor([[1., 2., 3.],
+            [1., 2., 3.]])
     """
     check_points(points)
     sigma = check_sigma(sigma)
@@ -362,6 +412,17 @@ def stochastic_finite_difference_gradient(
     -------
     torch.Tensor
         ``(N, m)`` gradient.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import stochastic_finite_difference_gradient
+    >>> plane = lambda x: x @ torch.tensor([1.0, 2.0, 3.0])
+    >>> g = stochastic_finite_difference_gradient(plane, torch.zeros(4096, 3), h=1e-2, seed=0)
+    >>> bool((g - torch.tensor([1.0, 2.0, 3.0])).norm(dim=-1).mean() > 1)  # one direction: noisy
+    True
+    >>> torch.allclose(g.mean(0), torch.tensor([1.0, 2.0, 3.0]), atol=0.2)  # but unbiased
+    True
     """
     check_points(points)
     h = _check_h(h)

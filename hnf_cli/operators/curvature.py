@@ -56,7 +56,17 @@ def _quadratic_form(g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
 
 
 def laplacian(hess: torch.Tensor) -> torch.Tensor:
-    """Trace of the Hessian: ``(N, m, m) -> (N,)`` (field units per length^2)."""
+    """Trace of the Hessian: ``(N, m, m) -> (N,)`` (field units per length^2).
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import autodiff_hessian, laplacian
+    >>> sphere = lambda x: x.norm(dim=-1) - 0.5              # radius 0.5
+    >>> g, hess = autodiff_hessian(sphere, torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.3, 0.4]]))
+    >>> laplacian(hess).round(decimals=4)                      # 2/r for |x| - r in 3D
+    tensor([4., 4.])
+    """
     out = hess[..., 0, 0]
     for i in range(1, hess.shape[-1]):
         out = out + hess[..., i, i]
@@ -68,6 +78,15 @@ def mean_curvature(g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
 
     For ``m = 3`` this is ``(|g|^2 tr H - g^T H g) / (2 |g|^3)``; for ``m = 2`` the
     curvature of the level curve, ``(|g|^2 tr H - g^T H g) / |g|^3``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import autodiff_hessian, mean_curvature
+    >>> sphere = lambda x: x.norm(dim=-1) - 0.5              # radius 0.5
+    >>> g, hess = autodiff_hessian(sphere, torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.3, 0.4]]))
+    >>> mean_curvature(g, hess).round(decimals=4)             # +1/r
+    tensor([2., 2.])
     """
     m = _check(g, hess)
     g64, h64 = g.to(torch.float64), hess.to(torch.float64)
@@ -82,6 +101,15 @@ def gaussian_curvature(g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
 
     For ``m = 3`` this equals ``g^T adj(H) g / |g|^4`` (product of the two principal
     curvatures); for ``m = 2`` it equals the curve's curvature.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import autodiff_hessian, gaussian_curvature
+    >>> sphere = lambda x: x.norm(dim=-1) - 0.5              # radius 0.5
+    >>> g, hess = autodiff_hessian(sphere, torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.3, 0.4]]))
+    >>> gaussian_curvature(g, hess).round(decimals=4)         # +1/r^2
+    tensor([4., 4.])
     """
     m = _check(g, hess)
     g64, h64 = g.to(torch.float64), hess.to(torch.float64)
@@ -121,6 +149,16 @@ def principal_curvatures(g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
     Eigenvalues of the shape operator ``P H P / |g|`` on the tangent space (i.e. of
     ``T^T H T / |g|`` for an orthonormal tangent basis ``T``).  For ``m = 3``:
     ``(N, 2)``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import autodiff_hessian, principal_curvatures
+    >>> sphere = lambda x: x.norm(dim=-1) - 0.5              # radius 0.5
+    >>> g, hess = autodiff_hessian(sphere, torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.3, 0.4]]))
+    >>> principal_curvatures(g, hess).round(decimals=4)       # k1 >= k2, both 1/r
+    tensor([[2., 2.],
+            [2., 2.]])
     """
     _check(g, hess)
     g64, h64 = g.to(torch.float64), hess.to(torch.float64)
@@ -132,5 +170,14 @@ def principal_curvatures(g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
 
 
 def normals(g: torch.Tensor) -> torch.Tensor:
-    """Unit normals ``g / |g|``, ``(N, m)`` (zero gradients give NaN)."""
+    """Unit normals ``g / |g|``, ``(N, m)`` (zero gradients give NaN).
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import normals
+    >>> normals(torch.tensor([[3.0, 0.0, 4.0], [0.0, -2.0, 0.0]]))
+    tensor([[ 0.6000,  0.0000,  0.8000],
+            [ 0.0000, -1.0000,  0.0000]])
+    """
     return g / _dot(g, g).sqrt().unsqueeze(-1)

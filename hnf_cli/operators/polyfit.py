@@ -321,6 +321,17 @@ def polyfit_jacobian(
     -------
     torch.Tensor
         ``(N, n, m)`` Jacobian, dtype of ``points``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import polyfit_jacobian
+    >>> A = torch.tensor([[1.0, 0.0, 2.0], [0.0, 3.0, 0.0]])
+    >>> J = polyfit_jacobian(lambda x: x @ A.T, torch.zeros(4, 3), sigma=1e-2, seed=0)
+    >>> J.shape
+    torch.Size([4, 2, 3])
+    >>> torch.allclose(J, A.expand(4, 2, 3), atol=1e-4)  # a linear field is fitted exactly
+    True
     """
     m = points.shape[-1] if isinstance(points, torch.Tensor) else 0
     s = check_sigma(sigma)
@@ -367,6 +378,20 @@ def polyfit_gradient(
     -------
     torch.Tensor
         ``(N, m)`` gradient, dtype of ``points``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import polyfit_gradient
+    >>> plane = lambda x: x @ torch.tensor([1.0, 2.0, 3.0])  # any callable is a field
+    >>> polyfit_gradient(plane, torch.zeros(2, 3), sigma=1e-2, k=64, seed=0).round(decimals=4)
+    tensor([[1., 2., 3.],
+            [1., 2., 3.]])
+    >>> sphere = lambda x: x.norm(dim=-1) - 0.5
+    >>> p = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.3, 0.4]])   # on the sphere
+    >>> g = polyfit_gradient(sphere, p, sigma=1e-2, seed=0)   # k = 256 iid samples
+    >>> torch.allclose(g, p / 0.5, atol=1e-2)                  # the exact normals
+    True
     """
     m = points.shape[-1] if isinstance(points, torch.Tensor) else 0
     s = check_sigma(sigma)
@@ -421,6 +446,19 @@ def polyfit_derivatives(
     Derivatives
         ``gradient`` ``(N, m)`` and ``hessian`` ``(N, m, m)`` (symmetric; None when
         ``degree=1``), dtype of ``points``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import polyfit_derivatives
+    >>> bowl = lambda x: (x**2).sum(-1)
+    >>> d = polyfit_derivatives(bowl, torch.tensor([[0.1, 0.2, 0.3]]), sigma=1e-2, seed=0)
+    >>> d.gradient.round(decimals=4)
+    tensor([[0.2000, 0.4000, 0.6000]])
+    >>> torch.allclose(d.hessian, 2 * torch.eye(3), atol=1e-4)
+    True
+    >>> polyfit_derivatives(bowl, torch.zeros(1, 3), sigma=1e-2, degree=1, seed=0).hessian is None
+    True
     """
     if degree == 1:
         g = polyfit_gradient(
@@ -486,6 +524,16 @@ def polyfit_hessian(
 
     Same as :func:`polyfit_derivatives` with ``degree=2``; unpacks as
     ``gradient, hessian = polyfit_hessian(...)``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from hnf_cli.operators import mean_curvature, polyfit_hessian
+    >>> sphere = lambda x: x.norm(dim=-1) - 0.5
+    >>> p = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.3, 0.4]])
+    >>> gradient, hessian = polyfit_hessian(sphere, p, sigma=1e-2, seed=0)
+    >>> torch.allclose(mean_curvature(gradient, hessian), torch.tensor(2.0), atol=0.05)  # 1 / radius
+    True
     """
     return polyfit_derivatives(
         field,

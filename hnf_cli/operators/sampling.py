@@ -202,7 +202,16 @@ def make_sampler(
     generator: torch.Generator | None = None,
     device: torch.device | str = "cpu",
 ) -> OffsetSampler:
-    """Build an :class:`OffsetSampler`; ``seed``/``generator`` as in :func:`resolve_seed`."""
+    """Build an :class:`OffsetSampler`; ``seed``/``generator`` as in :func:`resolve_seed`.
+
+    Examples
+    --------
+    >>> from hnf_cli.operators import make_sampler
+    >>> sampler = make_sampler("sobol", 8, 3, seed=0)   # k = 8 offsets in 3D per query
+    >>> z = sampler(0, 2)                               # those of queries 0 and 1
+    >>> z.shape, z.dtype
+    (torch.Size([2, 8, 3]), torch.float64)
+    """
     check_sampler(name)
     return OffsetSampler(name, k, m, seed=resolve_seed(seed, generator), device=device)
 
