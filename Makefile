@@ -25,9 +25,9 @@ setup:
 
 ## demo: the main job on the built-in torus (no download, no shared file): train a
 ## field, then autodiff vs polynomial-fit normals (errors against the exact torus) and
-## mean curvature
+## mean curvature; ends with a short summary (errors, files, what opens them)
 demo:
-	HNF=$(BIN)/hnf bash examples/quickstart.sh $(RUNS)/quickstart
+	HNF=$(BIN)/hnf PYTHON=$(BIN)/python bash examples/quickstart.sh $(RUNS)/quickstart
 
 ## test: the whole test suite (what CI runs); one thread per process: the tests' fields are
 ## tiny, and two threads on a busy 2-core machine oversubscribe it (measured 5x slower)
