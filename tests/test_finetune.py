@@ -146,7 +146,7 @@ def test_finetune_lowers_loss_and_ad_error_and_keeps_m(sphere_m, exact_reference
 def test_fresh_consistency_term_runs_and_still_improves(sphere_m, exact_reference):
     """The extra |F - M|^2 term on fresh points near the batch: M untouched, the AD normals
     still improve, and the run differs from the plain loss (the term is really applied).
-    Whether it preserves the surface better is measured on real meshes (README), not
+    Whether it preserves the surface better is measured on real meshes (docs/commands.md), not
     asserted on this tiny field (where it did not)."""
     before = _state(sphere_m)
     base = FinetuneConfig(sigmas=(3e-2,), steps=30, **FAST)

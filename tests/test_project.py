@@ -40,3 +40,13 @@ def test_make_help_lists_every_phony_target():
     out = subprocess.run(["make", "-s", "help"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     listed = {line.split()[0] for line in out.splitlines() if line.startswith("  ") and not line.startswith("   ")}
     assert phony <= listed, f"targets without a `## name:` comment: {sorted(phony - listed)}"
+
+
+def test_ci_runs_the_readme_commands():
+    """The README's set-up and test commands are what CI runs, with lint and the docs build."""
+    ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
+          if line.strip() and not line.lstrip().startswith("#")]
+    assert ci[-4:] == ["make setup", "make lint", "make docs", "make test"]
+    readme = (ROOT / "README.md").read_text()
+    for command in ("make setup", "make demo", "make test"):
+        assert f"\n{command} " in readme, f"the README's quick start lost `{command}`"
