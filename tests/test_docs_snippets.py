@@ -6,6 +6,7 @@
   subcommand and options must be in ``hnf SUB --help``; each ``make`` target must be a rule of
   the Makefile and each ``VAR=value`` a variable it uses; each ``python examples/X.py``
   option must be in the script's ``--help``; other programs must be known ones.
+- ``text`` blocks (sample output) are not run; a block with no language fails the suite.
 - A block preceded by ``<!-- skip-snippet: reason -->`` is skipped, and shows as a skipped
   test with its reason.
 """
@@ -203,6 +204,12 @@ def check_shell(code: str) -> list[str]:
 
 
 # --- the tests -----------------------------------------------------------------------------------
+
+def test_every_block_says_what_it_is():
+    """An untagged block would go unchecked: each is python, shell, or ``text`` (output, not run)."""
+    untagged = [s.where for s in ALL if s.lang not in PYTHON_LANGS | SHELL_LANGS | {"text"}]
+    assert not untagged, f"code blocks without python/sh/text: {untagged}"
+
 
 def test_there_are_snippets_to_check():
     assert len(SHELL) >= 10 and PYTHON_FILES, "the extraction found (almost) nothing: the fence regex is off"
