@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sys
 import time
+from contextlib import nullcontext
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -46,7 +47,7 @@ from hnf_cli.cli_support import (
     resolve_device,
     stderr,
 )
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
 
 app = typer.Typer(
     name="hnf",
@@ -153,7 +154,7 @@ def train(
     state = _resume_state_path(output, resume, save_every, quiet)
     started = time.perf_counter()
     with stderr.status("computing the signed-distance training pool", spinner="dots") if not quiet \
-            else _nullcontext():
+            else nullcontext():
         source = prepare_source(mesh, shape.value if shape else None, pool_size=config.pool_size,
                                 holdout=config.holdout, seed=seed, dim=dim)
     pool_seconds = time.perf_counter() - started
@@ -548,7 +549,7 @@ def _load_truth(ckpt, mesh: Path, n_points: int, seed: int, device, quiet: bool)
     check_memory(f"--eval-points {n_points}", n_points * _BYTES_PER_TRUTH_POINT, "use fewer --eval-points")
     _check_reference_mesh(mesh)
     _warn_if_other_mesh(ckpt, mesh)
-    with stderr.status("mesh ground truth", spinner="dots") if not quiet else _nullcontext():
+    with stderr.status("mesh ground truth", spinner="dots") if not quiet else nullcontext():
         truth = cached_mesh_ground_truth(mesh, n_samples=n_points, seed=seed)
     return ground_truth_in_field(ckpt, truth, device)
 
@@ -571,7 +572,7 @@ def _prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], f
     for path in outputs:
         check_output_path(path, force)
     if not mesh.exists():
-        raise HnfError(f"mesh {mesh} does not exist; check the path")
+        raise HnfFileNotFoundError(f"mesh {mesh} does not exist; check the path")
     torch_device = resolve_device(device)
     ckpt = _maybe_compiled(load_checkpoint(checkpoint, torch_device), compile_field)
     return ckpt, _load_truth(ckpt, mesh, eval_points, seed, torch_device, quiet), torch_device
@@ -682,7 +683,7 @@ def evaluate(
 
         vertices, faces = load_mesh_arrays(mesh)
         ref = (vertices - np.asarray(ckpt.center)) * ckpt.scale
-        with stderr.status("marching cubes, Chamfer and F-score", spinner="dots") if not quiet else _nullcontext():
+        with stderr.status("marching cubes, Chamfer and F-score", spinner="dots") if not quiet else nullcontext():
             report["surface"] = surface_metrics(ckpt.field, ref, faces, resolution=mc_resolution, tau=fscore_tau,
                                                 seed=seed, device=torch_device)
     report["seconds"] = time.perf_counter() - started
@@ -809,14 +810,6 @@ def sweep_sigma(
     else:
         typer.echo(f"best {PARAMETER[method]} = {result.best:.6g} ({criterion} {result.best_score:.4g}); "
                    f"curve: {out}, plot: {png}")
-
-
-class _nullcontext:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -24,7 +25,7 @@ from hnf_cli.cli_support import (
     resolve_device,
     stderr,
 )
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
 
 DEPTH_TOLERANCE = 0.02
 """Largest depth difference (normalised frame) between the field's and the mesh's hit for
@@ -151,7 +152,7 @@ def render(
         raise HnfUsageError(f"cannot write {out}: hnf render writes PNG pictures; name the output *.png")
     check_output_path(out, force)
     if reference is not None and not reference.is_file():
-        raise HnfError(f"mesh {reference} does not exist")
+        raise HnfFileNotFoundError(f"mesh {reference} does not exist")
 
     started = time.perf_counter()
     torch_device = resolve_device(device)
@@ -216,7 +217,7 @@ def render(
     rows: list[list[R.Panel | None]]
     if reference is not None:
         t0 = time.perf_counter()
-        with stderr.status("mesh reference", spinner="dots") if not quiet else _nullcontext():
+        with stderr.status("mesh reference", spinner="dots") if not quiet else nullcontext():
             mesh_hits = R.cast_mesh_rays(vertices, faces, origins, directions)
         if not mesh_hits.hit.any():
             raise HnfError(f"the camera sees no part of mesh {reference}; is it the mesh this field was trained "
@@ -261,11 +262,3 @@ def render(
         report["reference"] = ref_report
     report["seconds"] = time.perf_counter() - started
     emit_report(to_jsonable(report), as_json=as_json, title="hnf render")
-
-
-class _nullcontext:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None

@@ -1,8 +1,11 @@
 """Errors that the CLI turns into one clear line and a non-zero exit code.
 
-Library code raises :class:`HnfError` (runtime failure, exit 1) or
-:class:`HnfUsageError` (bad argument value, exit 2); the CLI catches both and
-prints ``error: <message>`` on stderr without a traceback.
+Library code raises :class:`HnfError` (runtime failure, exit 1),
+:class:`HnfUsageError` (bad argument value, exit 2; also a :class:`ValueError`) or
+:class:`HnfFileNotFoundError` (a missing input file, exit 1; also a
+:class:`FileNotFoundError`); the CLI catches them and prints ``error: <message>`` on
+stderr without a traceback. Python callers can catch them idiomatically
+(``except ValueError``, ``except FileNotFoundError``) or all at once (``except HnfError``).
 """
 
 from __future__ import annotations
@@ -14,7 +17,14 @@ class HnfError(Exception):
     exit_code: int = 1
 
 
-class HnfUsageError(HnfError):
+class HnfUsageError(HnfError, ValueError):
     """A bad command-line value (exit code 2, like Typer's own usage errors)."""
 
     exit_code: int = 2
+
+
+class HnfFileNotFoundError(HnfError, FileNotFoundError):
+    """An input file (checkpoint, mesh, points) that does not exist (exit code 1)."""
+
+    exit_code: int = 1
+

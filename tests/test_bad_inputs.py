@@ -245,7 +245,7 @@ def test_bad_input(case: Case, inputs, tmp_path, capsys, monkeypatch):
         (out / "ro").chmod(0o555)
         if os.geteuid() == 0:  # root writes anywhere: make the permission check see the folder as read-only
             real_access = os.access
-            monkeypatch.setattr("hnf_cli.io.outputs.os.access",
+            monkeypatch.setattr("hnf_cli.io.atomic.os.access",
                                 lambda p, mode: False if str(p).endswith("/ro") else real_access(p, mode))
     before = listing(out)
     argv = [a.format(out=out, **{k: str(v) for k, v in inputs.items()}) for a in case.argv]

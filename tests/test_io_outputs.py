@@ -1,4 +1,4 @@
-"""Tests of hnf_cli.io.outputs: atomicity, each writer, and dispatch by extension."""
+"""Tests of hnf_cli.io.atomic and hnf_cli.io.outputs: atomicity, each writer, and dispatch by extension."""
 
 from __future__ import annotations
 
@@ -12,11 +12,10 @@ import pytest
 import trimesh
 
 from hnf_cli.errors import HnfError, HnfUsageError
-from hnf_cli.io import outputs
+from hnf_cli.io import atomic
+from hnf_cli.io.atomic import atomic_output, check_output_path
+from hnf_cli.io.encode import colormap
 from hnf_cli.io.outputs import (
-    atomic_output,
-    check_output_path,
-    colormap,
     write_hdf5,
     write_json_report,
     write_npy,
@@ -101,7 +100,7 @@ def test_check_output_path_missing_parent(tmp_path):
 
 
 def test_check_output_path_not_writable(tmp_path, monkeypatch):
-    monkeypatch.setattr(outputs.os, "access", lambda *a, **k: False)
+    monkeypatch.setattr(atomic.os, "access", lambda *a, **k: False)
     with pytest.raises(HnfError, match="not writable"):
         check_output_path(tmp_path / "out.h5", force=False)
 

@@ -30,10 +30,10 @@ from typing import Any
 import torch
 
 from hnf_cli import __version__
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
 from hnf_cli.fields.config import FieldConfig
 from hnf_cli.fields.field import HybridField, NormalizedField
-from hnf_cli.io.outputs import atomic_output
+from hnf_cli.io.atomic import atomic_output
 
 FORMAT_NAME = "hnf-field"
 FORMAT_VERSION = 1
@@ -103,7 +103,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Che
     path = Path(path)
     recreate = "re-create it with `hnf train` (or `hnf finetune`)"
     if not path.exists():
-        raise HnfError(f"checkpoint {path} does not exist; check the path (`hnf train` writes checkpoints)")
+        raise HnfFileNotFoundError(f"checkpoint {path} does not exist; check the path (`hnf train` writes "
+                                   "checkpoints)")
     if path.is_dir():
         raise HnfError(f"checkpoint {path} is a folder, not a file; pass the .ckpt file inside it")
     if path.stat().st_size == 0:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 HALF_EXTENT = 0.9  # the longest half-extent after normalisation (DESIGN.md section 3)
@@ -28,7 +28,7 @@ def load_mesh(path: str | Path) -> Mesh:
 
     path = Path(path)
     if not path.exists():
-        raise HnfError(f"mesh {path} does not exist; check the path")
+        raise HnfFileNotFoundError(f"mesh {path} does not exist; check the path")
     if path.is_dir():
         raise HnfError(f"mesh {path} is a folder, not a file; pass the mesh file inside it")
     if path.suffix.lower() not in MESH_SUFFIXES:

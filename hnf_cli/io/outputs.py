@@ -2,7 +2,7 @@
 
 Every writer that takes a path writes to a temporary file in the destination
 folder and moves it onto the destination only when writing has finished
-(:func:`atomic_output`), so an interrupted command never leaves a truncated
+(:func:`~hnf_cli.io.atomic.atomic_output`), so an interrupted command never leaves a truncated
 file, and an existing file survives a failure untouched.
 
 Formats (chosen by :func:`write_output` from the extension):
@@ -19,20 +19,19 @@ Formats (chosen by :func:`write_output` from the extension):
 
 from __future__ import annotations
 
-import contextlib
 import json
-import math
-import os
 import re
-import secrets
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfUsageError
+from hnf_cli.io.atomic import atomic_output, check_output_path
+from hnf_cli.io.encode import colormap, flatten_columns, have_matplotlib, to_jsonable
+from hnf_cli.io.encode import hdf5_attr as _hdf5_attr
 
 __all__ = [
     "OUTPUT_EXTENSIONS",
@@ -53,130 +52,6 @@ OUTPUT_EXTENSIONS: tuple[str, ...] = (".h5", ".hdf5", ".ply", ".npy", ".csv", ".
 
 _PLY_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 
-
-# --------------------------------------------------------------------------- atomicity
-
-
-def check_output_path(path: str | Path, force: bool) -> Path:
-    """Check that ``path`` can be written, without writing anything.
-
-    Call it before long work so a command fails early on a bad output path.
-
-    Parameters
-    ----------
-    path : str or Path
-        Destination file; ``"-"`` (standard output) passes without checks.
-    force : bool
-        Whether an existing file may be overwritten.
-
-    Returns
-    -------
-    Path
-        ``path`` as a :class:`~pathlib.Path`.
-
-    Raises
-    ------
-    HnfUsageError
-        The file exists and ``force`` is false, or the path is a folder.
-    HnfError
-        The parent folder does not exist or is not writable.
-    """
-    if str(path) == "-":  # standard output: nothing to check
-        return Path("-")
-    path = Path(path)
-    if path.is_dir():
-        raise HnfUsageError(f"output {path} is a folder; pass a file name")
-    if (path.exists() or path.is_symlink()) and not force:
-        raise HnfUsageError(f"output {path} exists; pass --force to overwrite")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise HnfError(f"output folder {parent} does not exist; create it first")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise HnfError(f"output folder {parent} is not writable; choose another location")
-    return path
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | Path, *, force: bool) -> Iterator[Path]:
-    """Yield a temporary path that replaces ``path`` when the block completes.
-
-    The temporary file lies in the destination folder (so :func:`os.replace`
-    is atomic) and is named ``.{name}.tmp-{pid}-{random}{suffix}``, keeping the
-    suffix so libraries that pick the format from it (h5py, trimesh) work.
-    If the block raises anything, ``KeyboardInterrupt`` included, the
-    temporary file is removed and an existing ``path`` is left intact.
-
-    Parameters
-    ----------
-    path : str or Path
-        Destination file.
-    force : bool
-        Whether an existing file may be overwritten.
-
-    Yields
-    ------
-    Path
-        The temporary path to write to (not created yet).
-
-    Raises
-    ------
-    HnfUsageError, HnfError
-        As :func:`check_output_path`; :class:`HnfError` also if the block
-        wrote nothing to the temporary path.
-    """
-    if str(path) == "-":
-        raise HnfError("internal error: atomic_output needs a file path, not '-' (stdout)")
-    path = check_output_path(path, force)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
-    try:
-        try:
-            yield tmp
-        except OSError as exc:  # disk full, permissions, a vanished folder: one clear line, not a traceback
-            raise HnfError(f"cannot write output {path}: {_os_reason(exc)}; check the free space and "
-                           "permissions of its folder") from exc
-        if not tmp.exists():
-            raise HnfError(f"internal error: nothing was written for output {path}")
-        _commit(tmp, path, force)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-
-
-def _commit(tmp: Path, path: Path, force: bool) -> None:
-    """Move the finished ``tmp`` onto ``path`` atomically.
-
-    Without ``force`` the move must not replace a file that another process created
-    meanwhile (two jobs writing one output at once): a hard link creates ``path`` only
-    if it does not exist, atomically; filesystems without hard links fall back to a
-    check and a rename.
-    """
-    exists = HnfUsageError(f"output {path} exists; pass --force to overwrite")
-    try:
-        if force:
-            os.replace(tmp, path)
-            return
-        try:
-            os.link(tmp, path)
-        except FileExistsError:
-            raise exists from None
-        except OSError:  # no hard links here (some network or FAT filesystems)
-            if path.exists() or path.is_symlink():
-                raise exists from None
-            os.replace(tmp, path)
-            return
-        with contextlib.suppress(OSError):
-            tmp.unlink()  # path now holds the data; the second name goes
-    except OSError as exc:
-        raise HnfError(f"cannot write output {path}: {_os_reason(exc)}; check the free space and permissions "
-                       "of its folder") from exc
-
-
-def _os_reason(exc: OSError) -> str:
-    if exc.strerror:
-        return exc.strerror
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 # --------------------------------------------------------------------------- writers
@@ -531,7 +406,7 @@ def _write_ply_output(
     colors = None
     if color_by == "auto":
         first = next((k for k, v in rest.items() if v.ndim == 1), None)
-        if first is not None and _have_matplotlib():
+        if first is not None and have_matplotlib():
             colors = colormap(rest[first])
     elif color_by is not None:
         if color_by not in rest or rest[color_by].ndim != 1:
@@ -540,152 +415,3 @@ def _write_ply_output(
         colors = colormap(rest[color_by])
     return write_ply_points(path, points, normals=normals, scalars=scalars, colors=colors, comments=attrs, force=force)
 
-
-# --------------------------------------------------------------------------- helpers
-
-
-def flatten_columns(points: np.ndarray, values: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Flatten points and per-point values into named 1D columns.
-
-    Parameters
-    ----------
-    points : np.ndarray, shape (N, m)
-        Points; columns ``x y z`` for ``m <= 3``, else ``x0 .. x{m-1}``.
-    values : mapping of str to np.ndarray of shape (N,) or (N, k)
-        ``normals`` of shape (N, 3) become ``nx ny nz``; other (N, 3) arrays
-        ``{name}_x {name}_y {name}_z``; (N, k) arrays ``{name}_0 ..``.
-
-    Returns
-    -------
-    dict of str to np.ndarray of shape (N,)
-        Ordered columns.
-    """
-    points = np.asarray(points)
-    cols: dict[str, np.ndarray] = {}
-    m = points.shape[1]
-    axes = "xyz"[:m] if m <= 3 else [f"x{i}" for i in range(m)]
-    for i, axis in enumerate(axes):
-        cols[axis] = points[:, i]
-    for name, arr in values.items():
-        arr = np.asarray(arr)
-        if arr.ndim == 1:
-            cols[name] = arr
-        elif name == "normals" and arr.shape[1] == 3:
-            cols.update(nx=arr[:, 0], ny=arr[:, 1], nz=arr[:, 2])
-        elif arr.shape[1] == 3:
-            for i, axis in enumerate("xyz"):
-                cols[f"{name}_{axis}"] = arr[:, i]
-        else:
-            for i in range(arr.shape[1]):
-                cols[f"{name}_{i}"] = arr[:, i]
-    return cols
-
-
-def colormap(
-    values: np.ndarray,
-    name: str = "coolwarm",
-    vmin: float | None = None,
-    vmax: float | None = None,
-) -> np.ndarray:
-    """Map scalars to RGB colours with a matplotlib colormap.
-
-    Parameters
-    ----------
-    values : np.ndarray, shape (N,)
-        Scalars; NaN or infinite values are coloured mid-grey.
-    name : str, default "coolwarm"
-        A matplotlib colormap name.
-    vmin, vmax : float, optional
-        Colour range. By default it is symmetric around 0: ``[-a, a]`` with
-        ``a`` the larger magnitude of the 2nd and 98th percentiles of the
-        finite values (robust to outliers); ``a = 1`` when all are zero.
-
-    Returns
-    -------
-    np.ndarray, shape (N, 3), uint8
-        RGB colours.
-
-    Raises
-    ------
-    HnfError
-        matplotlib is not installed.
-    HnfUsageError
-        Unknown colormap name, or ``vmin >= vmax``.
-    """
-    try:
-        import matplotlib
-    except ImportError as exc:
-        raise HnfError("colouring points needs matplotlib; pip install matplotlib") from exc
-    values = np.asarray(values, dtype=np.float64).reshape(-1)
-    finite = np.isfinite(values)
-    if vmin is None or vmax is None:
-        if finite.any():
-            lo, hi = np.percentile(values[finite], [2.0, 98.0])
-            a = float(max(abs(lo), abs(hi)))
-        else:
-            a = 0.0
-        a = a if a > 0 else 1.0
-        vmin = -a if vmin is None else vmin
-        vmax = a if vmax is None else vmax
-    if not vmin < vmax:
-        raise HnfUsageError(f"colour range needs vmin < vmax, got {vmin} and {vmax}")
-    try:
-        cmap = matplotlib.colormaps[name]
-    except KeyError as exc:
-        raise HnfUsageError(f"unknown colormap {name!r}; try coolwarm, viridis, RdBu or seismic") from exc
-    t = np.clip((np.where(finite, values, 0.0) - vmin) / (vmax - vmin), 0.0, 1.0)
-    rgb = np.asarray(cmap(t))[:, :3]
-    out = np.rint(rgb * 255.0).astype(np.uint8)
-    out[~finite] = 128
-    return out
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Convert numpy types, paths, tuples and non-finite floats for :func:`json.dumps`.
-
-    NaN and infinite floats become ``None`` (``null``); mapping keys become strings.
-    """
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, set, frozenset)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return [to_jsonable(v) for v in obj.tolist()] if obj.ndim else to_jsonable(obj.item())
-    if isinstance(obj, np.generic):
-        return to_jsonable(obj.item())
-    if isinstance(obj, bool) or obj is None or isinstance(obj, (int, str)):
-        return obj
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, os.PathLike):
-        return os.fspath(obj)
-    raise HnfError(f"internal error: cannot store a {type(obj).__name__} in a JSON report")
-
-
-def _hdf5_attr(key: str, value: Any) -> Any:
-    if value is None:
-        return "none"
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, int) and not isinstance(value, bool) and not -(2**63) <= value < 2**63:
-        return str(value)  # HDF5 integers hold 64 bits; a larger Python int is kept exactly as text
-    if isinstance(value, (bool, int, float, str)):
-        return value
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    if isinstance(value, (Mapping, list, tuple)):
-        return json.dumps(to_jsonable(value))
-    if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
-        return value
-    raise HnfError(
-        f"internal error: attribute {key!r} has type {type(value).__name__}; use str, int, "
-        "float, bool, None or a JSON-able dict"
-    )
-
-
-def _have_matplotlib() -> bool:
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        return False
-    return True

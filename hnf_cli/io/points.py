@@ -30,7 +30,7 @@ from typing import TextIO
 
 import numpy as np
 
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
 
 __all__ = [
     "MESH_EXTENSIONS",
@@ -80,7 +80,7 @@ def read_points(path: str | Path, *, dim: int = 3) -> np.ndarray:
     path = Path(path)
     suffix = path.suffix.lower()
     if not path.exists():
-        raise HnfError(f"points file {path} does not exist; check the path")
+        raise HnfFileNotFoundError(f"points file {path} does not exist; check the path")
     if path.is_dir():
         raise HnfError(f"points path {path} is a folder; pass a points file")
     if suffix not in SUPPORTED_EXTENSIONS:

@@ -472,7 +472,7 @@ def plot_accuracy_vs_time(result: FinetuneResult, path: str | Path, *, force: bo
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from hnf_cli.io.outputs import atomic_output
+    from hnf_cli.io.atomic import atomic_output
 
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     for member in result.members:
