@@ -554,15 +554,6 @@ def _load_truth(ckpt, mesh: Path, n_points: int, seed: int, device, quiet: bool)
     return ground_truth_in_field(ckpt, truth, device)
 
 
-def _check_fit_k(k: int, degree: int) -> None:
-    """Refuse a k that does not exceed the number of coefficients of a 3D fit."""
-    from hnf_cli.operators.polyfit import n_coefficients
-
-    need = n_coefficients(3, degree)
-    if k <= need:
-        raise HnfUsageError(f"--k {k} is too small: the fit has {need} coefficients, so k must exceed it")
-
-
 def _prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], force: bool, device: str,
                       eval_points: int, seed: int, quiet: bool, compile_field: bool = False):
     """Checks and loading shared by evaluate and sweep-sigma: (checkpoint, truth, device)."""
@@ -625,19 +616,13 @@ def evaluate(
     """
     from rich.table import Table
 
-    from hnf_cli.evaluation.evaluate import (
-        CURVATURE_METHODS,
-        MethodSettings,
-        evaluate_methods,
-        markdown_table,
-        parse_methods,
-        settings_dict,
-    )
+    from hnf_cli.evaluation.evaluate import MethodSettings, evaluate_methods, markdown_table, settings_dict
     from hnf_cli.io.outputs import write_json_report
+    from hnf_cli.operators.methods import MESH_CURVATURE_METHODS, check_fit_k, parse_methods
     from hnf_cli.query import OperatorOptions, check_options
 
     method_list = parse_methods(methods)
-    curv_list = parse_methods(curvature_methods, CURVATURE_METHODS) if curvature_methods.strip() else []
+    curv_list = parse_methods(curvature_methods, MESH_CURVATURE_METHODS) if curvature_methods.strip() else []
     from hnf_cli.evaluation.sweep import SIGMA_GRID
     from hnf_cli.query import check_length
 
@@ -653,7 +638,7 @@ def evaluate(
         check_memory(f"--mc-resolution {mc_resolution}", mc_resolution**3 * _BYTES_PER_VOXEL,
                      "use a lower --mc-resolution (256 is the default) or --no-surface")
     if "polyfit" in method_list or "polyfit" in curv_list or "gad" in method_list:
-        _check_fit_k(k, 2 if "polyfit" in curv_list or degree == 2 else 1)
+        check_fit_k(k, 2 if "polyfit" in curv_list or degree == 2 else 1, option="--k")
     out = output if output is not None else Path(f"{checkpoint.stem}-eval.json")
     md_path = out.with_suffix(".md")
     started = time.perf_counter()
@@ -751,21 +736,15 @@ def sweep_sigma(
 
     Example: `sigma=$(hnf sweep-sigma bunny.ckpt --mesh bunny.obj --quiet)`.
     """
-    from hnf_cli.evaluation.evaluate import (
-        CURVATURE_METHODS,
-        PARAMETER,
-        MethodSettings,
-        evaluate_curvature,
-        evaluate_normals,
-        settings_dict,
-    )
+    from hnf_cli.evaluation.evaluate import MethodSettings, evaluate_curvature, evaluate_normals, settings_dict
     from hnf_cli.evaluation.sweep import H_GRID, SIGMA_GRID, plot_sweep, telescopic_search
     from hnf_cli.io.outputs import atomic_output, write_json_report
+    from hnf_cli.operators.methods import MESH_CURVATURE_METHODS, METHODS, SWEPT_NORMAL_METHODS, check_fit_k
     from hnf_cli.query import OperatorOptions, check_options
 
     if target not in ("normals", "curvature"):
         raise HnfUsageError(f"unknown --target {target!r}; choose normals or curvature")
-    allowed = ("polyfit", "fd", "gad", "sfd256") if target == "normals" else CURVATURE_METHODS
+    allowed = SWEPT_NORMAL_METHODS if target == "normals" else MESH_CURVATURE_METHODS
     if method not in allowed:
         raise HnfUsageError(f"--method {method!r} cannot be swept for {target}; choose one of {', '.join(allowed)}")
     if fine < 0:
@@ -773,7 +752,7 @@ def sweep_sigma(
     check_options(OperatorOptions(k=k, sampler=sampler, degree=degree, chunk=chunk, seed=seed))
     check_seed(seed)
     if method in ("polyfit", "gad"):
-        _check_fit_k(k, 2 if target == "curvature" or degree == 2 else 1)
+        check_fit_k(k, 2 if target == "curvature" or degree == 2 else 1, option="--k")
     out = output if output is not None else Path(f"{checkpoint.stem}-sweep-{target}-{method}.json")
     png = out.with_suffix(".png")
     started = time.perf_counter()
@@ -789,18 +768,18 @@ def sweep_sigma(
         rows.append(row)
         return row[criterion]
 
-    grid = SIGMA_GRID if PARAMETER[method] == "sigma" else H_GRID
-    with progress_bar(f"sweep {PARAMETER[method]}", len(grid) + fine, enabled=not quiet) as update:
+    grid = SIGMA_GRID if METHODS[method].parameter == "sigma" else H_GRID
+    with progress_bar(f"sweep {METHODS[method].parameter}", len(grid) + fine, enabled=not quiet) as update:
         result = telescopic_search(objective, grid, fine=fine, progress=lambda done, total: update(done))
     report = {"checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "mesh": str(mesh),
-              "target": target, "method": method, "parameter": PARAMETER[method], "criterion": criterion,
+              "target": target, "method": method, "parameter": METHODS[method].parameter, "criterion": criterion,
               "best": result.best, "best_score": result.best_score, "bracket": result.bracket,
               "coarse_grid": list(grid), "curve": [{"value": v, "score": sc} for v, sc in result.curve],
               "rows": rows, "eval_points": len(truth.points), "settings": settings_dict(settings),
               "seconds": time.perf_counter() - started}
     write_json_report(out, report, force=force)
     with atomic_output(png, force=force) as tmp:
-        plot_sweep(result, str(tmp), xlabel=f"{PARAMETER[method]} (normalised frame)",
+        plot_sweep(result, str(tmp), xlabel=f"{METHODS[method].parameter} (normalised frame)",
                    ylabel="mean angle error (deg)" if target == "normals" else "mean RRE",
                    title=f"{checkpoint.stem}: {method} {target}")
     if quiet:
@@ -808,7 +787,7 @@ def sweep_sigma(
     elif as_json:
         emit_report(report, as_json=True, title="")
     else:
-        typer.echo(f"best {PARAMETER[method]} = {result.best:.6g} ({criterion} {result.best_score:.4g}); "
+        typer.echo(f"best {METHODS[method].parameter} = {result.best:.6g} ({criterion} {result.best_score:.4g}); "
                    f"curve: {out}, plot: {png}")
 
 

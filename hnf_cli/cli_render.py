@@ -34,27 +34,16 @@ a pixel to be compared: beyond it they show different parts (silhouettes, missin
 TRACE_CHUNK = 2**16
 """Rays traced together by default."""
 
-_LABELS = {"ad": "AD", "fd": "FD", "gad": "GAD", "sfd": "SFD", "sfd256": "SFD256", "polyfit": "polyfit"}
-
-
 def method_title(method: str, settings: Any) -> str:
     """Panel label of a method with its length parameter, e.g. ``FD (h = 0.0156)``."""
-    from hnf_cli.evaluation.evaluate import PARAMETER
+    from hnf_cli.operators.methods import METHODS
 
-    value = settings.value(method)
-    if PARAMETER[method] is None:
-        return f"{_LABELS[method]} (autodiff)"
-    if PARAMETER[method] == "sigma":
-        return f"{_LABELS[method]} \u03c3={value:.3g} k={settings.k}"
-    return f"{_LABELS[method]} h={value:.3g}"
-
-
-def _check_lengths(sigma: float, gad_sigma: float, h: float, sfd_h: float) -> None:
-    for name, value in (("--sigma", sigma), ("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h)):
-        require_positive(name, value)
-        if value > 1.0:
-            raise HnfUsageError(f"{name} {value} is wider than the field's domain [-1, 1]; lengths are in the "
-                                "normalised frame (try 1e-3 to 3e-2)")
+    value, entry = settings.value(method), METHODS[method]
+    if entry.parameter is None:
+        return f"{entry.label} (autodiff)"
+    if entry.parameter == "sigma":
+        return f"{entry.label} \u03c3={value:.3g} k={settings.k}"
+    return f"{entry.label} h={value:.3g}"
 
 
 def _warn_if_other_mesh(ckpt: Any, mesh: Path) -> None:
@@ -119,10 +108,10 @@ def render(
     import torch
 
     from hnf_cli import rendering as R
-    from hnf_cli.evaluation.evaluate import PARAMETER, MethodSettings, parse_methods, settings_dict
+    from hnf_cli.evaluation.evaluate import MethodSettings, settings_dict
     from hnf_cli.fields.checkpoint import load_checkpoint
     from hnf_cli.io.outputs import atomic_output, check_output_path, to_jsonable
-    from hnf_cli.operators.polyfit import n_coefficients
+    from hnf_cli.operators.methods import METHODS, check_degree, check_fit_k, check_length, parse_methods
     from hnf_cli.operators.sampling import check_sampler
 
     # ---- every check before any work
@@ -132,7 +121,8 @@ def render(
     R.check_fov(fov)
     R.up_vector(up)
     bg = R.parse_background(background)
-    _check_lengths(sigma, gad_sigma, h, sfd_h)
+    for name, value in (("--sigma", sigma), ("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h)):
+        check_length(name, value)
     require_positive("--error-max", error_max)
     require_positive("--distance", distance, allow_none=True)
     if not (math.isfinite(elevation) and -90 <= elevation <= 90):
@@ -140,11 +130,9 @@ def render(
     if not math.isfinite(azimuth):
         raise HnfUsageError(f"--azimuth must be a finite angle, got {azimuth}")
     check_sampler(sampler)
-    if degree not in (1, 2):
-        raise HnfUsageError(f"--degree must be 1 or 2, got {degree}")
-    if k < 1 or ("polyfit" in method_list and k <= n_coefficients(3, degree)):
-        raise HnfUsageError(f"--k {k} is too small: the fit has {n_coefficients(3, degree)} coefficients, so k "
-                            "must exceed it")
+    check_degree(degree)
+    if k < 1 or "polyfit" in method_list:
+        check_fit_k(k, degree, option="--k")
     if chunk is not None and chunk < 1:
         raise HnfUsageError(f"--chunk must be positive, got {chunk}")
     out = output if output is not None else Path(f"{checkpoint.stem}-render.png")
@@ -210,7 +198,8 @@ def render(
         normals_full[method] = full
         shaded[method] = R.to_image(R.shade(normals, shade_mode, view=view, camera=camera, up=up), hit, width,
                                     height, bg)
-        rows_report[method] = {"parameter": PARAMETER[method], "value": settings.value(method), "seconds": seconds}
+        rows_report[method] = {"parameter": METHODS[method].parameter, "value": settings.value(method),
+                               "seconds": seconds}
 
     # ---- mesh reference and errors
     ref_report: dict[str, Any] | None = None
@@ -232,7 +221,8 @@ def render(
             errors = R.pixel_angle_errors(normals_full[method], mesh_hits.normals, valid)
             stats = R.error_stats(errors)
             rows_report[method].update(stats)
-            error_panels.append(R.Panel(title=f"{_LABELS[method]}: {stats['mean_error_deg']:.2f}\u00b0 mean error",
+            label = METHODS[method].label
+            error_panels.append(R.Panel(title=f"{label}: {stats['mean_error_deg']:.2f}\u00b0 mean error",
                                         errors=errors.reshape(height, width), mask=hit.reshape(height, width),
                                         vmax=error_max))
         ref_report = {"mesh": str(reference), "backend": mesh_hits.backend, "pixels_hit": int(mesh_hits.hit.sum()),

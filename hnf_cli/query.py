@@ -25,13 +25,13 @@ from hnf_cli.fields.level_set import sample_zero_level_set
 from hnf_cli.io.points import check_in_domain, read_points
 from hnf_cli.operators import CURVATURE_METHODS, CURVATURE_QUANTITIES, GRADIENT_METHODS, curvature, gradient
 from hnf_cli.operators.engine import run_chunked
+from hnf_cli.operators.methods import MIN_LENGTH, check_degree, check_length
 from hnf_cli.operators.sampling import check_sampler
 
-Progress = Callable[[int], object]
+__all__ = ["MIN_LENGTH", "OperatorOptions", "check_length", "check_options", "compute_curvature",
+           "compute_normals", "query_points", "to_source_frame"]
 
-MIN_LENGTH = 1e-6
-"""Smallest accepted sigma / h (normalised frame): below it the field's float32 coordinates
-no longer resolve the samples (measured: FD and the fit return zero gradients at 1e-8)."""
+Progress = Callable[[int], object]
 
 # Power of the normalisation scale that converts each quantity to the source frame.
 QUANTITY_SCALE_POWER = {"mean": 1, "gaussian": 2, "laplacian": 1, "principal": 1, "hessian": 1}
@@ -94,31 +94,13 @@ def check_options(opts: OperatorOptions, *, quantity: str | None = None) -> None
     check_length("--sigma", opts.sigma)
     check_length("--h", opts.h)
     check_sampler(opts.sampler)  # also when the method ignores it: a typo must not pass silently
-    if opts.degree not in (1, 2):
-        raise HnfUsageError(f"--degree must be 1 or 2, got {opts.degree}")
+    check_degree(opts.degree)
     if opts.samples < 1:
         raise HnfUsageError(f"--samples must be positive, got {opts.samples}")
     if opts.chunk is not None and opts.chunk < 1:
         raise HnfUsageError(f"--chunk must be positive, got {opts.chunk}")
     if opts.max_memory_mb is not None and not (opts.max_memory_mb > 0 and math.isfinite(opts.max_memory_mb)):
         raise HnfUsageError(f"--max-memory must be a positive number of MB, got {opts.max_memory_mb}")
-
-
-def check_length(name: str, value: float, upper: float = 1.0) -> float:
-    """A sigma or h in the normalised frame: finite, in [MIN_LENGTH, upper] (usage error otherwise).
-
-    ``upper`` is 1 (the domain's half-width) for `normals` and `curvature`; `evaluate` allows
-    the largest value `sweep-sigma` can choose, so a sweep's result always feeds it.
-    """
-    if not (value > 0 and math.isfinite(value)):
-        raise HnfUsageError(f"{name} must be a positive number, got {value}")
-    if value > upper:
-        raise HnfUsageError(f"{name} {value} is wider than {upper:g} (the field's domain is [-1, 1]); it is a "
-                            "length in the normalised frame (try 1e-3 to 3e-2)")
-    if value < MIN_LENGTH:
-        raise HnfUsageError(f"{name} {value} is below {MIN_LENGTH:g}, where the field's float32 coordinates no "
-                            "longer resolve the samples; use at least 1e-5 (typically 1e-3 to 3e-2)")
-    return value
 
 
 def field_values(field: torch.nn.Module, points: torch.Tensor, chunk: int = 2**16) -> torch.Tensor:

@@ -16,33 +16,29 @@ from typing import Any
 import numpy as np
 import torch
 
-from hnf_cli.errors import HnfUsageError
 from hnf_cli.evaluation.metrics import curvature_metrics, normal_metrics
 from hnf_cli.fields.checkpoint import Checkpoint
 from hnf_cli.io.points import check_in_domain
 from hnf_cli.operators import curvature as curvature_operator
 from hnf_cli.operators import gradient
+from hnf_cli.operators.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, parse_methods
+
+__all__ = ["MESH_CURVATURE_METHODS", "NORMAL_METHODS", "GroundTruthInField", "MethodSettings", "evaluate_curvature",
+           "evaluate_methods", "evaluate_normals", "ground_truth_in_field", "markdown_table", "normal_gradient",
+           "parse_methods", "settings_dict"]
 
 Progress = Callable[[int], object]
-
-NORMAL_METHODS = ("ad", "fd", "gad", "sfd", "sfd256", "polyfit")
-"""Normal operators ``evaluate`` knows; ``sfd256`` is SFD averaged over 256 directions."""
-CURVATURE_METHODS = ("fd", "polyfit")
-"""Mean-curvature operators compared (AD curvature is ~0 on ReLU hybrid fields)."""
-PARAMETER = {"ad": None, "fd": "h", "gad": "sigma", "sfd": "h", "sfd256": "h", "polyfit": "sigma"}
-"""The length parameter of each method (normalised frame)."""
-
 
 @dataclass(frozen=True)
 class MethodSettings:
     """Parameters of every operator in one evaluation (lengths in the normalised frame)."""
 
-    polyfit_sigma: float = 1e-2
-    gad_sigma: float = 5e-3
-    fd_h: float = 2 / 128
-    sfd_h: float = 2 / 128
-    curvature_sigma: float = 1e-2
-    curvature_h: float = 2 / 64
+    polyfit_sigma: float = METHODS["polyfit"].default
+    gad_sigma: float = METHODS["gad"].default
+    fd_h: float = METHODS["fd"].default
+    sfd_h: float = METHODS["sfd"].default
+    curvature_sigma: float = METHODS["polyfit"].curvature_default
+    curvature_h: float = METHODS["fd"].curvature_default
     k: int = 256
     sampler: str = "iid"
     degree: int = 1
@@ -55,16 +51,6 @@ class MethodSettings:
             return self.curvature_sigma if method == "polyfit" else self.curvature_h
         return {"polyfit": self.polyfit_sigma, "gad": self.gad_sigma, "fd": self.fd_h, "sfd": self.sfd_h,
                 "sfd256": self.sfd_h}.get(method)
-
-
-def parse_methods(text: str, allowed: tuple[str, ...] = NORMAL_METHODS) -> list[str]:
-    """``"ad,fd,polyfit"`` -> ``["ad", "fd", "polyfit"]``; refuses unknown names."""
-    methods = [m.strip().lower() for m in text.split(",") if m.strip()]
-    unknown = [m for m in methods if m not in allowed]
-    if unknown or not methods:
-        raise HnfUsageError(f"unknown method(s) {', '.join(unknown) or '(none given)'}; "
-                            f"choose from {', '.join(allowed)}")
-    return list(dict.fromkeys(methods))
 
 
 @dataclass
@@ -88,15 +74,8 @@ def ground_truth_in_field(checkpoint: Checkpoint, ground_truth: dict[str, np.nda
 def normal_gradient(field: Callable, points: torch.Tensor, method: str, value: float | None,
                     settings: MethodSettings, progress: Progress | None = None) -> torch.Tensor:
     """Gradient (N, 3) by one of :data:`NORMAL_METHODS` with length parameter ``value``."""
-    base = "sfd" if method == "sfd256" else method
-    kwargs: dict[str, Any] = {"k": settings.k, "sampler": settings.sampler, "seed": settings.seed,
-                              "degree": settings.degree, "chunk": settings.chunk, "progress": progress,
-                              "samples": 256 if method == "sfd256" else 1}
-    if PARAMETER[method] == "sigma":
-        kwargs["sigma"] = value
-    elif PARAMETER[method] == "h":
-        kwargs["h"] = value
-    return gradient(field, points, base, **kwargs)
+    return gradient(field, points, **METHODS[method].gradient_options(value), k=settings.k, sampler=settings.sampler,
+                    seed=settings.seed, degree=settings.degree, chunk=settings.chunk, progress=progress)
 
 
 def evaluate_normals(field: Callable, truth: GroundTruthInField, method: str, value: float | None,
@@ -106,7 +85,7 @@ def evaluate_normals(field: Callable, truth: GroundTruthInField, method: str, va
     grad = normal_gradient(field, truth.points, method, value, settings, progress)
     seconds = time.perf_counter() - start
     metrics = normal_metrics(grad.detach().double().cpu().numpy(), truth.normals)
-    return {"method": method, "target": "normals", "parameter": PARAMETER[method], "value": value,
+    return {"method": method, "target": "normals", "parameter": METHODS[method].parameter, "value": value,
             **metrics, "seconds": seconds}
 
 
@@ -114,12 +93,12 @@ def evaluate_curvature(field: Callable, truth: GroundTruthInField, method: str, 
                        settings: MethodSettings, progress: Progress | None = None) -> dict[str, Any]:
     """Mean-curvature RRE metrics and seconds of the FD or polynomial-fit operator."""
     start = time.perf_counter()
-    kwargs: dict[str, Any] = {"sigma": value} if method == "polyfit" else {"h": value}
+    kwargs: dict[str, Any] = {METHODS[method].parameter: value}
     values, _ = curvature_operator(field, truth.points, "mean", method, k=settings.k, sampler=settings.sampler,
                                    seed=settings.seed, chunk=settings.chunk, progress=progress, **kwargs)
     seconds = time.perf_counter() - start
     metrics = curvature_metrics(values.detach().double().cpu().numpy(), truth.mean_curvature)
-    return {"method": method, "target": "curvature", "parameter": PARAMETER[method], "value": value,
+    return {"method": method, "target": "curvature", "parameter": METHODS[method].parameter, "value": value,
             **metrics, "seconds": seconds}
 
 
@@ -129,7 +108,7 @@ def evaluate_methods(field: Callable, truth: GroundTruthInField, methods: list[s
     """One row per (target, method): normals for ``methods``, mean curvature for
     ``curvature_methods`` (default: those of FD and polyfit among ``methods``)."""
     if curvature_methods is None:
-        curvature_methods = [m for m in methods if m in CURVATURE_METHODS]
+        curvature_methods = [m for m in methods if m in MESH_CURVATURE_METHODS]
     rows = []
     for method in methods:
         cb = (lambda n, m=method: progress(f"normals {m}", n)) if progress else None

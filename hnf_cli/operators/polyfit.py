@@ -30,6 +30,7 @@ import torch
 
 from hnf_cli.errors import HnfUsageError
 from hnf_cli.operators.engine import check_points, run_chunked
+from hnf_cli.operators.methods import check_fit_k
 from hnf_cli.operators.sampling import OffsetSampler, make_sampler
 
 Field = Callable[[torch.Tensor], torch.Tensor]
@@ -64,12 +65,7 @@ def check_sigma(sigma: float | None, name: str = "sigma") -> float:
 def _check_fit_args(degree: int, k: int, m: int) -> None:
     if degree not in (1, 2):
         raise HnfUsageError(f"degree must be 1 (linear) or 2 (quadratic), got {degree!r}")
-    if isinstance(k, bool) or int(k) != k:
-        raise HnfUsageError(f"k must be an integer, got {k!r}")
-    p = n_coefficients(m, degree)
-    if k <= p:
-        kind = "linear" if degree == 1 else "quadratic"
-        raise HnfUsageError(f"k={k} samples cannot determine a {kind} fit in {m}D: k must exceed the {p} coefficients")
+    check_fit_k(k, degree, m)
 
 
 def _pairs(m: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,234 @@
+"""The dispatchers :func:`gradient` and :func:`curvature`: one entry point per derivative
+order that picks the operator by name (see :mod:`hnf_cli.operators.methods`) and chunks
+through :func:`~hnf_cli.operators.engine.run_chunked`."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+import hnf_cli.operators.curvature as _curv
+from hnf_cli.errors import HnfUsageError
+from hnf_cli.operators.baselines import (
+    ad_hessian_kernel,
+    autodiff_gradient,
+    fd_hessian_kernel,
+    finite_difference_gradient,
+    gaussian_autodiff_gradient,
+    stochastic_finite_difference_gradient,
+)
+from hnf_cli.operators.engine import check_points, run_chunked
+from hnf_cli.operators.methods import CURVATURE_METHODS, GRADIENT_METHODS
+from hnf_cli.operators.polyfit import (
+    check_sigma,
+    fit_chunked,
+    gradient_from_coefficients,
+    hessian_from_coefficients,
+    polyfit_gradient,
+)
+from hnf_cli.operators.sampling import check_sampler
+
+Field = Callable[[torch.Tensor], torch.Tensor]
+Progress = Callable[[int], object]
+
+CURVATURE_QUANTITIES: tuple[str, ...] = (
+    "mean",
+    "gaussian",
+    "laplacian",
+    "principal",
+    "hessian",
+)
+"""Quantities accepted by :func:`curvature`."""
+
+
+def _unknown(kind: str, value: object, choices) -> HnfUsageError:
+    return HnfUsageError(f"unknown {kind} {value!r}; choose one of: {', '.join(sorted(choices))}")
+
+
+def gradient(
+    field: Field,
+    points: torch.Tensor,
+    method: str,
+    *,
+    sigma: float | None = None,
+    h: float | None = None,
+    k: int = 256,
+    sampler: str = "iid",
+    seed: int | None = 0,
+    degree: int = 1,
+    samples: int | None = None,
+    chunk: int | None = None,
+    max_memory_mb: float | None = None,
+    progress: Progress | None = None,
+) -> torch.Tensor:
+    """Gradient ``(N, m)`` of a scalar field by the named method.
+
+    Parameters
+    ----------
+    method
+        ``"ad"`` (autodiff), ``"fd"`` (central differences, needs ``h``),
+        ``"gad"`` (Gaussian-averaged AD, needs ``sigma``; ``k``, ``sampler``),
+        ``"sfd"`` (stochastic FD, needs ``h``; ``samples`` directions, default 1)
+        or ``"polyfit"`` (local polynomial fit, needs ``sigma``; ``k``,
+        ``sampler``, ``degree``).
+    sigma, h
+        Sample width / FD step, length units.  Options a method does not use are
+        ignored.
+    seed
+        Seed of the stochastic methods (default 0: reproducible).
+    chunk, max_memory_mb, progress
+        Chunking, see :func:`~hnf_cli.operators.engine.run_chunked`.
+    """
+    check_points(points)
+    chunking = dict(chunk=chunk, max_memory_mb=max_memory_mb, progress=progress)
+    if method == "ad":
+        return autodiff_gradient(field, points, **chunking)
+    if method == "fd":
+        return finite_difference_gradient(field, points, h=_need(h, "h", method), **chunking)
+    if method == "sfd":
+        return stochastic_finite_difference_gradient(
+            field,
+            points,
+            h=_need(h, "h", method),
+            samples=1 if samples is None else samples,
+            seed=seed,
+            **chunking,
+        )
+    if method == "gad":
+        check_sampler(sampler)
+        return gaussian_autodiff_gradient(
+            field,
+            points,
+            sigma=_need(sigma, "sigma", method),
+            k=k,
+            sampler=sampler,
+            seed=seed,
+            **chunking,
+        )
+    if method == "polyfit":
+        check_sampler(sampler)
+        return polyfit_gradient(
+            field,
+            points,
+            sigma=_need(sigma, "sigma", method),
+            k=k,
+            sampler=sampler,
+            seed=seed,
+            degree=degree,
+            **chunking,
+        )
+    raise _unknown("gradient method", method, GRADIENT_METHODS)
+
+
+def _need(value: float | None, name: str, method: str) -> float:
+    if value is None:
+        raise HnfUsageError(f"method {method!r} needs {name} (none given)")
+    return check_sigma(value, name=name)
+
+
+def _quantity(quantity: str, g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
+    if quantity == "mean":
+        return _curv.mean_curvature(g, hess)
+    if quantity == "gaussian":
+        return _curv.gaussian_curvature(g, hess)
+    if quantity == "laplacian":
+        return _curv.laplacian(hess)
+    if quantity == "principal":
+        return _curv.principal_curvatures(g, hess)
+    return hess
+
+
+def curvature(
+    field: Field,
+    points: torch.Tensor,
+    quantity: str,
+    method: str = "polyfit",
+    *,
+    sigma: float | None = None,
+    h: float | None = None,
+    k: int = 256,
+    sampler: str = "iid",
+    seed: int | None = 0,
+    chunk: int | None = None,
+    max_memory_mb: float | None = None,
+    progress: Progress | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Second-order quantity of a scalar field and the gradient it used.
+
+    Parameters
+    ----------
+    quantity
+        ``"mean"`` / ``"gaussian"`` curvature ``(N,)``, ``"laplacian"`` ``(N,)``,
+        ``"principal"`` curvatures ``(N, m - 1)`` (descending) or ``"hessian"``
+        ``(N, m, m)``.  Sign convention in :mod:`hnf_cli.operators.curvature`.
+    method
+        ``"polyfit"`` (quadratic fit, needs ``sigma``; ``k`` must exceed
+        ``(m+1)(m+2)/2``), ``"fd"`` (central-difference Hessian, needs ``h``) or
+        ``"ad"`` (double backward; smooth fields only).
+
+    Returns
+    -------
+    tuple of torch.Tensor
+        ``(values, gradient)``; the gradient ``(N, m)`` comes from the same fit or
+        stencil.  Per chunk only the requested quantity is kept, so memory stays
+        bounded for large N.
+    """
+    check_points(points)
+    if quantity not in CURVATURE_QUANTITIES:
+        raise _unknown("curvature quantity", quantity, CURVATURE_QUANTITIES)
+    if method not in CURVATURE_METHODS:
+        raise _unknown("curvature method", method, CURVATURE_METHODS)
+    m = points.shape[1]
+    if quantity in ("mean", "gaussian", "principal") and m < 2:
+        raise HnfUsageError(f"{quantity} curvature needs m >= 2, got m = {m}")
+
+    if method == "polyfit":
+        s = _need(sigma, "sigma", method)
+        check_sampler(sampler)
+
+        def post(c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            if c.shape[-1] != 1:
+                raise HnfUsageError("curvature needs a scalar field")
+            g = gradient_from_coefficients(c, m, s)[:, 0, :].to(points.dtype)
+            hess = hessian_from_coefficients(c, m, s).to(points.dtype)
+            return _quantity(quantity, g, hess), g
+
+        values, g = fit_chunked(
+            field,
+            points,
+            sigma=s,
+            k=k,
+            sampler=sampler,
+            seed=seed,
+            generator=None,
+            degree=2,
+            stencil=None,
+            chunk=chunk,
+            max_memory_mb=max_memory_mb,
+            progress=progress,
+            differentiable=False,
+            post=post,
+        )
+        return values, g
+
+    if method == "fd":
+        kernel = fd_hessian_kernel(field, _need(h, "h", method), m)
+        samples = 1 + 2 * m * m
+    else:
+        kernel = ad_hessian_kernel(field)
+        samples = 2 * m
+
+    def run(q: torch.Tensor, start: int) -> tuple[torch.Tensor, torch.Tensor]:
+        g, hess = kernel(q, start)
+        return _quantity(quantity, g, hess), g
+
+    values, g = run_chunked(
+        run,
+        points,
+        chunk=chunk,
+        max_memory_mb=max_memory_mb,
+        samples_per_point=samples,
+        progress=progress,
+    )
+    return values, g
