@@ -61,7 +61,7 @@ PROBES = (
     ("hnf_cli.query", "query_points", "zero-level-set sampling"),
     ("hnf_cli.query", "compute_normals", "normal operator"),
     ("hnf_cli.io.outputs", "write_output", "output file"),
-    ("hnf_cli.cli", "_check_reference_mesh", "mesh load + watertight check"),
+    ("hnf_cli.jobs.common", "check_reference_mesh", "mesh load + watertight check"),
     ("hnf_cli.evaluation.ground_truth", "load_mesh_arrays", "mesh load"),
     ("hnf_cli.evaluation.ground_truth", "cached_mesh_ground_truth", "mesh ground truth"),
     ("hnf_cli.evaluation.evaluate", "evaluate_methods", "operators (evaluate)"),

@@ -44,9 +44,9 @@ def install(mode: str, marker: Path) -> None:
     """Patch the pause point for ``mode`` into this process."""
     state = {"fired": False}
     if mode == "progress":
-        import hnf_cli.cli as cli
+        from hnf_cli.cli import support
 
-        real = cli.progress_bar
+        real = support.progress_bar
 
         @contextmanager
         def pausing_progress_bar(description, total, **kwargs):
@@ -59,7 +59,7 @@ def install(mode: str, marker: Path) -> None:
 
                 yield wrapped
 
-        cli.progress_bar = pausing_progress_bar
+        support.progress_bar = pausing_progress_bar
         return
     target = os.environ.get("HNF_TEST_TARGET")  # the output name whose commit pauses
     for name in ("replace", "link"):

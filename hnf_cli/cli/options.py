@@ -1,19 +1,23 @@
-"""Typer option types shared by the ``hnf`` subcommands (one declaration each)."""
+"""Typer option types shared by the ``hnf`` subcommands (one declaration each), and option parsing."""
 
 from __future__ import annotations
 
+from enum import Enum
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+
+from hnf_cli.errors import HnfUsageError
+from hnf_cli.operators.methods import method_help
 
 SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for every random choice (weights, samples).")]
 DeviceOpt = Annotated[str, typer.Option("--device", help="cpu, cuda or cuda:N.")]
 ForceOpt = Annotated[bool, typer.Option("--force", "-f", help="Overwrite an existing output file.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the report as JSON on stdout.")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
-MethodOpt = Annotated[str, typer.Option("--method", "-m", help="polyfit (local polynomial fit), ad "
-                                         "(autodiff), fd (central differences), gad (Gaussian-averaged AD), "
-                                         "sfd (stochastic FD).")]
+MethodOpt = Annotated[str, typer.Option("--method", "-m", help=method_help(("polyfit", "ad", "fd", "gad", "sfd"))
+                                         + ".")]
 SigmaOpt = Annotated[float, typer.Option("--sigma", help="Std of the Gaussian samples (polyfit, gad), in the "
                                          "field's normalised [-1, 1]^3 frame.")]
 HOpt = Annotated[float, typer.Option("--h", help="Finite-difference step (fd, sfd), normalised frame.")]
@@ -34,3 +38,29 @@ SaveEveryOpt = Annotated[int, typer.Option("--save-every", help="Steps between r
 CompileOpt = Annotated[bool, typer.Option("--compile", help="Evaluate the field through torch.compile: about 4x "
                                           "faster sampling operators on a CPU, after a one-off compilation of "
                                           "~20 s (cached on disk). Worth it above ~10^7 field evaluations.")]
+MeshOpt = Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh: add accuracy metrics against "
+                                                 "its ground truth (closest mesh point) to the report.")]
+EvalPointsOpt = Annotated[int, typer.Option("--eval-points", help="Ground-truth surface samples (the paper: "
+                                            "2^18).")]
+
+
+class Arch(str, Enum):
+    ngp = "ngp"
+    dense = "dense"
+    triplane = "triplane"
+
+
+class Shape(str, Enum):
+    sphere = "sphere"
+    torus = "torus"
+
+
+def parse_floats(text: str, name: str) -> tuple[float, ...]:
+    """``"1e-3,6e-3"`` -> ``(0.001, 0.006)``; usage error naming option ``name`` otherwise."""
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise HnfUsageError(f"{name} must be comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise HnfUsageError(f"{name} is empty")
+    return values

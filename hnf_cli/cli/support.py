@@ -1,29 +1,25 @@
-"""Shared plumbing of the CLI: error reporting, devices, progress bars, reports."""
+"""Shared plumbing of the CLI: error reporting, signals, progress bars, reports on the console."""
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from functools import wraps
 from typing import Any, TypeVar
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError
+from hnf_cli.jobs.common import Reporter
 
 stderr = Console(stderr=True)
 F = TypeVar("F", bound=Callable[..., Any])
-
-
-MAX_SEED = 2**63 - 1
-"""Largest accepted ``--seed`` (torch, numpy and HDF5 attributes all hold 63-bit integers)."""
 
 
 class Terminated(KeyboardInterrupt):
@@ -105,60 +101,6 @@ def handle_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
-def resolve_device(name: str) -> Any:
-    """A torch device from ``cpu``, ``cuda`` or ``cuda:N``; refuse an absent GPU clearly."""
-    import torch
-
-    if name == "cpu":
-        return torch.device("cpu")
-    if name == "cuda" or name.startswith("cuda:"):
-        if not torch.cuda.is_available():
-            raise HnfUsageError(f"--device {name} requested but CUDA is not available on this machine; "
-                                "use --device cpu")
-        try:
-            device = torch.device(name)
-        except RuntimeError:
-            raise HnfUsageError(f"--device {name!r} is not a valid device; use cpu, cuda or cuda:N") from None
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise HnfUsageError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) present")
-        return device
-    raise HnfUsageError(f"--device {name!r} is not a valid device; use cpu, cuda or cuda:N")
-
-
-def require_positive(name: str, value: float | int | None, *, allow_none: bool = False) -> None:
-    """Refuse a non-positive or non-finite option value with a usage error."""
-    if value is None and allow_none:
-        return
-    if value is None or not (value > 0 and math.isfinite(value)):
-        raise HnfUsageError(f"{name} must be a positive number, got {value}")
-
-
-def check_seed(seed: int) -> int:
-    """Refuse a seed that torch, numpy or an HDF5 attribute cannot hold (usage error)."""
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
-        raise HnfUsageError(f"--seed must be an integer from 0 to 2^63-1, got {seed}")
-    return seed
-
-
-def physical_memory_bytes() -> int | None:
-    """Total RAM of this machine, or None where the OS does not say."""
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
-    except (AttributeError, OSError, ValueError):
-        return None
-
-
-def check_memory(what: str, need_bytes: float, fix: str) -> None:
-    """Refuse, before any work, a job whose arrays alone would not fit in this machine's RAM.
-
-    ``what`` names the option (``"--n 10000000000"``), ``fix`` says what to do instead.
-    """
-    total = physical_memory_bytes()
-    if total is not None and need_bytes > total:
-        raise HnfUsageError(f"{what} needs about {need_bytes / 2**30:,.0f} GiB of memory, more than this "
-                            f"machine's {total / 2**30:,.0f} GiB; {fix}")
-
-
 @contextmanager
 def progress_bar(description: str, total: int, *, enabled: bool = True,
                  extra: str | None = None) -> Iterator[Callable[..., None]]:
@@ -214,10 +156,23 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def maybe_compiled(field, enabled: bool):
-    """``field`` wrapped by :func:`~hnf_cli.fields.compiled.compile_field` for ``--compile``."""
-    if not enabled:
-        return field
-    from hnf_cli.fields.compiled import compile_field
+class ConsoleReporter(Reporter):
+    """A job's progress on stderr: rich progress bars and spinners (none when ``quiet``),
+    dim notes (none when ``quiet``) and yellow warnings (always)."""
 
-    return compile_field(field)
+    def __init__(self, quiet: bool = False) -> None:
+        self.quiet = quiet
+
+    def bar(self, description: str, total: int, *, extra: str | None = None
+            ) -> AbstractContextManager[Callable[..., None]]:
+        return progress_bar(description, total, enabled=not self.quiet, extra=extra)
+
+    def status(self, message: str) -> AbstractContextManager[Any]:
+        return stderr.status(message, spinner="dots") if not self.quiet else nullcontext()
+
+    def note(self, message: str) -> None:
+        if not self.quiet:
+            stderr.print(f"[dim]{message}[/]", highlight=False)
+
+    def warn(self, message: str) -> None:
+        stderr.print(f"[yellow]warning:[/] {message}", highlight=False, soft_wrap=True)

@@ -1,31 +1,20 @@
-"""``hnf render``: sphere-traced pictures of a field's surface, one panel per normal operator.
-
-Registered on the app at the end of :mod:`hnf_cli.cli`; this module must not import
-from it (the import would be circular).  The work lives in :mod:`hnf_cli.rendering`.
-"""
+"""The ``hnf render`` job: sphere-traced pictures of a field's surface, one panel per normal operator,
+beside an optional mesh reference with per-pixel angle-error panels (built from :mod:`hnf_cli.rendering`)."""
 
 from __future__ import annotations
 
 import math
 import time
-from contextlib import nullcontext
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Any
 
 import numpy as np
-import typer
 
-from hnf_cli.cli_options import CompileOpt, DeviceOpt, ForceOpt, JsonOpt, KOpt, QuietOpt, SamplerOpt, SeedOpt
-from hnf_cli.cli_support import (
-    emit_report,
-    handle_errors,
-    maybe_compiled,
-    progress_bar,
-    require_positive,
-    resolve_device,
-    stderr,
-)
 from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
+from hnf_cli.jobs.common import SILENT, Reporter, maybe_compiled, require_positive, resolve_device, warn_if_other_mesh
+from hnf_cli.operators.methods import METHODS
 
 DEPTH_TOLERANCE = 0.02
 """Largest depth difference (normalised frame) between the field's and the mesh's hit for
@@ -34,10 +23,23 @@ a pixel to be compared: beyond it they show different parts (silhouettes, missin
 TRACE_CHUNK = 2**16
 """Rays traced together by default."""
 
+
+@dataclass
+class RenderReport:
+    """What :func:`render_field` drew and measured."""
+
+    output: Path
+    """The PNG written."""
+    pixels_hit: int
+    """Pixels whose ray meets the field's zero level set."""
+    methods: dict[str, dict[str, Any]]
+    """Per method: its length parameter and value, seconds, and (with a reference) error statistics."""
+    report: dict[str, Any]
+    """The JSON-able report the CLI prints: camera, trace statistics, methods, reference."""
+
+
 def method_title(method: str, settings: Any) -> str:
     """Panel label of a method with its length parameter, e.g. ``FD (h = 0.0156)``."""
-    from hnf_cli.operators.methods import METHODS
-
     value, entry = settings.value(method), METHODS[method]
     if entry.parameter is None:
         return f"{entry.label} (autodiff)"
@@ -46,76 +48,35 @@ def method_title(method: str, settings: Any) -> str:
     return f"{entry.label} h={value:.3g}"
 
 
-def _warn_if_other_mesh(ckpt: Any, mesh: Path) -> None:
-    from hnf_cli.fields.checkpoint import file_sha256
+def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
+                 methods: str | Sequence[str] = "ad,fd,polyfit", shade_mode: str = "specular", azimuth: float = 30.0,
+                 elevation: float = 20.0, distance: float | None = None, fov: float = 40.0,
+                 resolution: str | int = "512", up: str = "y", reference: Path | None = None,
+                 error_max: float = 10.0, background: str = "white", sigma: float = METHODS["polyfit"].default,
+                 gad_sigma: float = METHODS["gad"].default, h: float = METHODS["fd"].default,
+                 sfd_h: float = METHODS["sfd"].default, k: int = 256, sampler: str = "iid", degree: int = 1,
+                 chunk: int | None = None, seed: int = 0, device: str = "cpu", compile_field: bool = False,
+                 force: bool = False, reporter: Reporter = SILENT) -> RenderReport:
+    """Render a checkpoint's field shaded with each method's normals, side by side, to a PNG.
 
-    if ckpt.source.get("kind") == "mesh" and ckpt.source.get("sha256") not in (None, file_sha256(mesh)):
-        stderr.print(f"[yellow]warning:[/] {mesh} is not the mesh this field was trained on "
-                     f"({ckpt.source.get('path')}); the errors compare different shapes",
-                     highlight=False, soft_wrap=True)
-
-
-@handle_errors
-def render(
-    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint written by `hnf train`.")],
-    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="PNG to write (default "
-                                                   "CKPT-render.png).")] = None,
-    methods: Annotated[str, typer.Option("--methods", help="Comma-separated normal operators, one panel each: "
-                                         "ad, fd, gad, sfd, sfd256, polyfit.")] = "ad,fd,polyfit",
-    shade_mode: Annotated[str, typer.Option("--shade", help="normals (normal map of mesh-frame normals), diffuse "
-                                            "(Lambertian light), specular (mirror reflection of a checkered sky: "
-                                            "shows normal noise most plainly).")] = "specular",
-    azimuth: Annotated[float, typer.Option("--azimuth", help="Camera direction around the up axis, degrees "
-                                           "(up y: 0 looks from +z, 90 from +x).")] = 30.0,
-    elevation: Annotated[float, typer.Option("--elevation", help="Camera height above the horizontal plane, "
-                                             "degrees in [-90, 90].")] = 20.0,
-    distance: Annotated[Optional[float], typer.Option("--distance", help="Camera distance to the surface's "
-                                                      "centre, mesh units (default: fit the surface in view).")]
-    = None,
-    fov: Annotated[float, typer.Option("--fov", help="Vertical field of view, degrees in (0, 180).")] = 40.0,
-    resolution: Annotated[str, typer.Option("--resolution", "-r", help="Panel size in pixels: N or WIDTHxHEIGHT "
-                                            "(8 to 4096).")] = "512",
-    up: Annotated[str, typer.Option("--up", help="Mesh-frame axis pointing up in the picture: x, y or z.")] = "y",
-    reference: Annotated[Optional[Path], typer.Option("--reference", help="Mesh to render as a reference panel "
-                                                      "(ray casting, interpolated vertex normals), adding a "
-                                                      "per-pixel angle-error panel per method.")] = None,
-    error_max: Annotated[float, typer.Option("--error-max", help="Top of the error colour scale, degrees.")]
-    = 10.0,
-    background: Annotated[str, typer.Option("--background", help="transparent, a colour name, #rrggbb or r,g,b.")]
-    = "white",
-    sigma: Annotated[float, typer.Option("--sigma", help="polyfit sigma (std of its Gaussian samples), "
-                                         "normalised frame.")] = 1e-2,
-    gad_sigma: Annotated[float, typer.Option("--gad-sigma", help="GAD sigma, normalised frame.")] = 5e-3,
-    h: Annotated[float, typer.Option("--h", help="FD step, normalised frame.")] = 2 / 128,
-    sfd_h: Annotated[float, typer.Option("--sfd-h", help="SFD / SFD256 step, normalised frame.")] = 2 / 128,
-    k: KOpt = 256,
-    sampler: SamplerOpt = "iid",
-    degree: Annotated[int, typer.Option("--degree", help="Polynomial degree of the fit (1 or 2).")] = 1,
-    chunk: Annotated[Optional[int], typer.Option("--chunk", help="Rays traced together (default 65536) and "
-                                                 "points per operator chunk (default: from a 512 MB budget).")]
-    = None,
-    seed: SeedOpt = 0,
-    device: DeviceOpt = "cpu",
-    compile_field: CompileOpt = False,
-    force: ForceOpt = False,
-    as_json: JsonOpt = False,
-    quiet: QuietOpt = False,
-) -> None:
-    """Sphere-traced pictures of a field's surface shaded with each operator's normals, side by side.
-
-    Example: `hnf render bunny.ckpt --methods ad,fd,polyfit --reference bunny.obj -o bunny.png`.
+    The camera orbits the surface in the mesh frame (angles in degrees, ``distance`` in mesh
+    units, default: fit the surface in view); lengths are in the normalised frame. With a
+    ``reference`` mesh, a panel of the mesh and a per-pixel angle-error panel per method.
     """
     import torch
 
     from hnf_cli import rendering as R
     from hnf_cli.evaluation.evaluate import MethodSettings, settings_dict
     from hnf_cli.fields.checkpoint import load_checkpoint
-    from hnf_cli.io.outputs import atomic_output, check_output_path, to_jsonable
+    from hnf_cli.io.atomic import atomic_output, check_output_path
+    from hnf_cli.io.encode import to_jsonable
     from hnf_cli.operators.methods import METHODS, check_degree, check_fit_k, check_length, parse_methods
     from hnf_cli.operators.sampling import check_sampler
 
     # ---- every check before any work
-    method_list = parse_methods(methods)
+    checkpoint = Path(checkpoint)
+    reference = Path(reference) if reference is not None else None
+    method_list = parse_methods(methods if isinstance(methods, str) else ",".join(methods))
     R.check_shade(shade_mode)
     width, height = R.parse_resolution(resolution)
     R.check_fov(fov)
@@ -135,7 +96,7 @@ def render(
         check_fit_k(k, degree, option="--k")
     if chunk is not None and chunk < 1:
         raise HnfUsageError(f"--chunk must be positive, got {chunk}")
-    out = output if output is not None else Path(f"{checkpoint.stem}-render.png")
+    out = Path(output) if output is not None else Path(f"{checkpoint.stem}-render.png")
     if out.suffix.lower() != ".png":
         raise HnfUsageError(f"cannot write {out}: hnf render writes PNG pictures; name the output *.png")
     check_output_path(out, force)
@@ -152,7 +113,7 @@ def render(
         from hnf_cli.evaluation.ground_truth import load_mesh_arrays
 
         vertices, faces = load_mesh_arrays(reference)
-        _warn_if_other_mesh(ckpt, reference)
+        warn_if_other_mesh(ckpt, reference, reporter)
 
     # ---- camera
     target, radius, samples = R.fit_view(field, ckpt.center, ckpt.scale, device=torch_device)
@@ -171,7 +132,7 @@ def render(
     origins, directions = camera.rays()
     ray_o, ray_d = R.to_field_frame(origins, directions, ckpt.center, ckpt.scale, device=torch_device)
     t0 = time.perf_counter()
-    with progress_bar("tracing", len(origins), enabled=not quiet) as update:
+    with reporter.bar("tracing", len(origins)) as update:
         trace = R.sphere_trace(field, ray_o, ray_d, chunk=chunk or TRACE_CHUNK, progress=update)
     trace_seconds = time.perf_counter() - t0
     hit = trace.hit.cpu().numpy()
@@ -190,7 +151,7 @@ def render(
     shaded: dict[str, Any] = {}
     for method in method_list:
         t0 = time.perf_counter()
-        with progress_bar(f"normals {method}", len(points), enabled=not quiet) as update:
+        with reporter.bar(f"normals {method}", len(points)) as update:
             normals = R.field_normals(field, points, method, settings, progress=update)
         seconds = time.perf_counter() - t0
         full = np.full((len(hit), 3), np.nan)
@@ -206,7 +167,7 @@ def render(
     rows: list[list[R.Panel | None]]
     if reference is not None:
         t0 = time.perf_counter()
-        with stderr.status("mesh reference", spinner="dots") if not quiet else nullcontext():
+        with reporter.status("mesh reference"):
             mesh_hits = R.cast_mesh_rays(vertices, faces, origins, directions)
         if not mesh_hits.hit.any():
             raise HnfError(f"the camera sees no part of mesh {reference}; is it the mesh this field was trained "
@@ -251,4 +212,4 @@ def render(
     if ref_report is not None:
         report["reference"] = ref_report
     report["seconds"] = time.perf_counter() - started
-    emit_report(to_jsonable(report), as_json=as_json, title="hnf render")
+    return RenderReport(output=out, pixels_hit=int(hit.sum()), methods=rows_report, report=to_jsonable(report))

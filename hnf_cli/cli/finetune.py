@@ -1,0 +1,87 @@
+"""``hnf finetune``: fine-tune a field so that its own autodiff normals become accurate (work:
+:func:`hnf_cli.jobs.finetune.finetune_field`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from hnf_cli.cli.options import (
+    DeviceOpt,
+    ForceOpt,
+    JsonOpt,
+    QuietOpt,
+    ResumeOpt,
+    SamplerOpt,
+    SaveEveryOpt,
+    SeedOpt,
+    parse_floats,
+)
+from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
+from hnf_cli.errors import HnfUsageError
+
+
+@handle_errors
+def finetune(
+    checkpoint: Annotated[Path, typer.Argument(help="Pre-trained field checkpoint (M).")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Fine-tuned checkpoint to write.")]
+    = Path("tuned.ckpt"),
+    sigma: Annotated[Optional[float], typer.Option("--sigma", help="sigma of the polynomial-fit targets "
+                                                   "(normalised frame).")] = None,
+    sigmas: Annotated[Optional[str], typer.Option("--sigmas", help="Ensemble: comma-separated sigmas (the "
+                                                  "paper: 1e-3 to 1e-2); the best member is kept.")] = None,
+    target: Annotated[str, typer.Option("--target", help="polyfit or fd targets.")] = "polyfit",
+    hs: Annotated[Optional[str], typer.Option("--hs", help="FD target steps, comma-separated (the paper: "
+                                              "2/2^i, 5 <= i <= 9).")] = None,
+    steps: Annotated[int, typer.Option("--steps", help="Adam steps per member (the paper: 4000).")] = 400,
+    lr: Annotated[float, typer.Option("--lr", help="Adam learning rate (the paper: 2e-3, constant).")] = 2e-3,
+    lr_final: Annotated[Optional[float], typer.Option("--lr-final", help="Decay the learning rate exponentially "
+                                                      "to this value at the last step (default: constant).")]
+    = None,
+    fresh_consistency: Annotated[float, typer.Option("--fresh-consistency", help="Std of fresh points near the "
+                                                     "batch for an extra |F - M|^2 term (0: the paper's loss).")]
+    = 0.0,
+    lam: Annotated[float, typer.Option("--lambda", help="Weight of the gradient-matching term (the paper: 1; "
+                                       "3e-4 measured better here, see README).")] = 3e-4,
+    batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 4096,
+    pool_size: Annotated[int, typer.Option("--pool-size", help="Points whose targets are computed once.")]
+    = 2**18,
+    k: Annotated[int, typer.Option("--k", help="Samples per target point.")] = 64,
+    sampler: SamplerOpt = "shared",
+    mesh: Annotated[Optional[Path], typer.Option("--mesh", help="Judge ensemble members by AD normal error "
+                                                 "against this mesh (else by agreement with M's "
+                                                 "polynomial-fit normals).")] = None,
+    eval_points: Annotated[int, typer.Option("--eval-points", help="Ground-truth points for --mesh.")] = 8192,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="Write a PNG of each member's AD normal error "
+                                                 "against wall time.")] = None,
+    resume: ResumeOpt = False,
+    save_every: SaveEveryOpt = 100,
+    seed: SeedOpt = 0,
+    device: DeviceOpt = "cpu",
+    compile_field: Annotated[bool, typer.Option("--compile", help="Evaluate the frozen field M through "
+                                                "torch.compile for the pool, the targets and the judge (about 4x "
+                                                "faster there, after a one-off ~20 s compilation); the "
+                                                "double-backward steps stay eager.")] = False,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Fine-tune a field so that its own autodiff normals become accurate.
+
+    Loss |F - M|^2 + lambda ||grad_AD F - grad_hat M||^2 with M the frozen input field
+    and grad_hat its polynomial-fit (or FD) gradient, computed once for a pool of points.
+    """
+    from hnf_cli.jobs.finetune import finetune_field
+
+    if sigma is not None and sigmas is not None:
+        raise HnfUsageError("give --sigma or --sigmas, not both")
+    member_sigmas = parse_floats(sigmas, "--sigmas") if sigmas else ((sigma,) if sigma is not None else (1e-2,))
+    member_hs = parse_floats(hs, "--hs") if hs else (2 / 128,)
+    result = finetune_field(checkpoint, output, sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
+                            lr_final=lr_final, fresh_consistency=fresh_consistency, lam=lam, batch=batch,
+                            pool_size=pool_size, k=k, sampler=sampler, mesh=mesh, eval_points=eval_points, plot=plot,
+                            resume=resume, save_every=save_every, seed=seed, device=device,
+                            compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
+    emit_report(result.report, as_json=as_json, title="hnf finetune")

@@ -1,0 +1,76 @@
+"""``hnf render``: sphere-traced pictures of a field's surface, one panel per normal operator (work:
+:func:`hnf_cli.jobs.render.render_field`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from hnf_cli.cli.options import CompileOpt, DeviceOpt, ForceOpt, JsonOpt, KOpt, QuietOpt, SamplerOpt, SeedOpt
+from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
+from hnf_cli.operators.methods import METHODS, NORMAL_METHODS
+
+POLYFIT, GAD, FD, SFD = (METHODS[name] for name in ("polyfit", "gad", "fd", "sfd"))
+
+
+@handle_errors
+def render(
+    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint written by `hnf train`.")],
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="PNG to write (default "
+                                                   "CKPT-render.png).")] = None,
+    methods: Annotated[str, typer.Option("--methods", help="Comma-separated normal operators, one panel each: "
+                                         + ", ".join(NORMAL_METHODS) + ".")] = "ad,fd,polyfit",
+    shade_mode: Annotated[str, typer.Option("--shade", help="normals (normal map of mesh-frame normals), diffuse "
+                                            "(Lambertian light), specular (mirror reflection of a checkered sky: "
+                                            "shows normal noise most plainly).")] = "specular",
+    azimuth: Annotated[float, typer.Option("--azimuth", help="Camera direction around the up axis, degrees "
+                                           "(up y: 0 looks from +z, 90 from +x).")] = 30.0,
+    elevation: Annotated[float, typer.Option("--elevation", help="Camera height above the horizontal plane, "
+                                             "degrees in [-90, 90].")] = 20.0,
+    distance: Annotated[Optional[float], typer.Option("--distance", help="Camera distance to the surface's "
+                                                      "centre, mesh units (default: fit the surface in view).")]
+    = None,
+    fov: Annotated[float, typer.Option("--fov", help="Vertical field of view, degrees in (0, 180).")] = 40.0,
+    resolution: Annotated[str, typer.Option("--resolution", "-r", help="Panel size in pixels: N or WIDTHxHEIGHT "
+                                            "(8 to 4096).")] = "512",
+    up: Annotated[str, typer.Option("--up", help="Mesh-frame axis pointing up in the picture: x, y or z.")] = "y",
+    reference: Annotated[Optional[Path], typer.Option("--reference", help="Mesh to render as a reference panel "
+                                                      "(ray casting, interpolated vertex normals), adding a "
+                                                      "per-pixel angle-error panel per method.")] = None,
+    error_max: Annotated[float, typer.Option("--error-max", help="Top of the error colour scale, degrees.")]
+    = 10.0,
+    background: Annotated[str, typer.Option("--background", help="transparent, a colour name, #rrggbb or r,g,b.")]
+    = "white",
+    sigma: Annotated[float, typer.Option("--sigma", help="polyfit sigma (std of its Gaussian samples), "
+                                         "normalised frame.")] = POLYFIT.default,
+    gad_sigma: Annotated[float, typer.Option("--gad-sigma", help="GAD sigma, normalised frame.")] = GAD.default,
+    h: Annotated[float, typer.Option("--h", help="FD step, normalised frame.")] = FD.default,
+    sfd_h: Annotated[float, typer.Option("--sfd-h", help="SFD / SFD256 step, normalised frame.")] = SFD.default,
+    k: KOpt = 256,
+    sampler: SamplerOpt = "iid",
+    degree: Annotated[int, typer.Option("--degree", help="Polynomial degree of the fit (1 or 2).")] = 1,
+    chunk: Annotated[Optional[int], typer.Option("--chunk", help="Rays traced together (default 65536) and "
+                                                 "points per operator chunk (default: from a 512 MB budget).")]
+    = None,
+    seed: SeedOpt = 0,
+    device: DeviceOpt = "cpu",
+    compile_field: CompileOpt = False,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Sphere-traced pictures of a field's surface shaded with each operator's normals, side by side.
+
+    Example: `hnf render bunny.ckpt --methods ad,fd,polyfit --reference bunny.obj -o bunny.png`.
+    """
+    from hnf_cli.jobs.render import render_field
+
+    result = render_field(checkpoint, output, methods=methods, shade_mode=shade_mode, azimuth=azimuth,
+                          elevation=elevation, distance=distance, fov=fov, resolution=resolution, up=up,
+                          reference=reference, error_max=error_max, background=background, sigma=sigma,
+                          gad_sigma=gad_sigma, h=h, sfd_h=sfd_h, k=k, sampler=sampler, degree=degree, chunk=chunk,
+                          seed=seed, device=device, compile_field=compile_field, force=force,
+                          reporter=ConsoleReporter(quiet))
+    emit_report(result.report, as_json=as_json, title="hnf render")

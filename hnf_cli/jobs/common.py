@@ -1,0 +1,208 @@
+"""What the jobs share: progress reporting, argument checks, devices, mesh ground truth, resume states.
+
+A job reports progress through a :class:`Reporter`; the base class shows nothing and turns
+warnings into :func:`warnings.warn`, the CLI passes one that draws progress bars on stderr.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from pathlib import Path
+from typing import Any
+
+from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
+
+MAX_SEED = 2**63 - 1
+"""Largest accepted ``--seed`` (torch, numpy and HDF5 attributes all hold 63-bit integers)."""
+
+BYTES_PER_NORMALS_POINT = 256
+"""Rough memory of one query point in `normals` (float32 work arrays, float64 outputs, a copy to write)."""
+BYTES_PER_CURVATURE_POINT = 512
+BYTES_PER_TRUTH_POINT = 512
+"""Rough memory of one ground-truth point (surface sample, normals, curvature, each operator's output)."""
+BYTES_PER_VOXEL = 40
+"""Marching cubes: grid coordinates (float32 x 3, built by meshgrid and stack) and the values."""
+
+
+class Reporter:
+    """How a job shows what it does; this base shows nothing (warnings go to :func:`warnings.warn`)."""
+
+    def bar(self, description: str, total: int, *, extra: str | None = None
+            ) -> AbstractContextManager[Callable[..., None]]:
+        """A progress bar over ``total`` units; yields ``update(completed, **fields)``."""
+        return _silent_bar()
+
+    def status(self, message: str) -> AbstractContextManager[Any]:
+        """A spinner with ``message`` while the block runs."""
+        return nullcontext()
+
+    def note(self, message: str) -> None:
+        """A side remark (resuming from a state, a fine-tuning member's result)."""
+
+    def warn(self, message: str) -> None:
+        """A result that may not mean what the caller expects."""
+        warnings.warn(message, stacklevel=3)
+
+
+@contextmanager
+def _silent_bar() -> Iterator[Callable[..., None]]:
+    yield lambda completed, **fields: None
+
+
+SILENT = Reporter()
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def require_positive(name: str, value: float | int | None, *, allow_none: bool = False) -> None:
+    """Refuse a non-positive or non-finite option value with a usage error."""
+    if value is None and allow_none:
+        return
+    if value is None or not (value > 0 and math.isfinite(value)):
+        raise HnfUsageError(f"{name} must be a positive number, got {value}")
+
+
+def check_seed(seed: int) -> int:
+    """Refuse a seed that torch, numpy or an HDF5 attribute cannot hold (usage error)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise HnfUsageError(f"--seed must be an integer from 0 to 2^63-1, got {seed}")
+    return seed
+
+
+def physical_memory_bytes() -> int | None:
+    """Total RAM of this machine, or None where the OS does not say."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def check_memory(what: str, need_bytes: float, fix: str) -> None:
+    """Refuse, before any work, a job whose arrays alone would not fit in this machine's RAM.
+
+    ``what`` names the option (``"--n 10000000000"``), ``fix`` says what to do instead.
+    """
+    total = physical_memory_bytes()
+    if total is not None and need_bytes > total:
+        raise HnfUsageError(f"{what} needs about {need_bytes / 2**30:,.0f} GiB of memory, more than this "
+                            f"machine's {total / 2**30:,.0f} GiB; {fix}")
+
+
+def resolve_device(name: str) -> Any:
+    """A torch device from ``cpu``, ``cuda`` or ``cuda:N``; refuse an absent GPU clearly."""
+    import torch
+
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda" or name.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise HnfUsageError(f"--device {name} requested but CUDA is not available on this machine; "
+                                "use --device cpu")
+        try:
+            device = torch.device(name)
+        except RuntimeError:
+            raise HnfUsageError(f"--device {name!r} is not a valid device; use cpu, cuda or cuda:N") from None
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise HnfUsageError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) present")
+        return device
+    raise HnfUsageError(f"--device {name!r} is not a valid device; use cpu, cuda or cuda:N")
+
+
+def maybe_compiled(field, enabled: bool):
+    """``field`` wrapped by :func:`~hnf_cli.fields.compiled.compile_field` for ``--compile``."""
+    if not enabled:
+        return field
+    from hnf_cli.fields.compiled import compile_field
+
+    return compile_field(field)
+
+
+# --------------------------------------------------------------------------- reference meshes
+
+
+def check_reference_mesh(mesh: Path) -> None:
+    """Refuse a reference mesh that cannot give ground truth: missing, empty, unreadable, not a
+    closed (watertight) triangle mesh, or degenerate: the same checks as `hnf train`."""
+    from hnf_cli.geometry.mesh import load_mesh
+
+    load_mesh(mesh)
+
+
+def warn_if_other_mesh(ckpt: Any, mesh: Path, reporter: Reporter) -> None:
+    """Warn when ``mesh`` is not the mesh the checkpoint's field was trained on."""
+    from hnf_cli.fields.checkpoint import file_sha256
+
+    recorded = ckpt.source.get("sha256") if ckpt.source.get("kind") == "mesh" else None
+    if recorded is not None and recorded != file_sha256(mesh):
+        reporter.warn(f"{mesh} is not the mesh this field was trained on ({ckpt.source.get('path')}); metrics "
+                      "compare different shapes")
+    elif ckpt.source.get("kind") == "analytic":
+        reporter.warn(f"this field was trained on an analytic {ckpt.source.get('shape')}, not on {mesh}")
+
+
+def load_truth(ckpt: Any, mesh: Path, n_points: int, seed: int, device: Any, reporter: Reporter,
+               show_status: bool = True) -> Any:
+    """Cached mesh ground truth at ``n_points`` surface samples, mapped to the field's frame
+    (:class:`~hnf_cli.evaluation.evaluate.GroundTruthInField`)."""
+    from hnf_cli.evaluation.evaluate import ground_truth_in_field
+    from hnf_cli.evaluation.ground_truth import cached_mesh_ground_truth
+
+    if n_points < 1:
+        raise HnfUsageError(f"--eval-points must be positive, got {n_points}")
+    check_memory(f"--eval-points {n_points}", n_points * BYTES_PER_TRUTH_POINT, "use fewer --eval-points")
+    check_reference_mesh(mesh)
+    warn_if_other_mesh(ckpt, mesh, reporter)
+    with reporter.status("mesh ground truth") if show_status else nullcontext():
+        truth = cached_mesh_ground_truth(mesh, n_samples=n_points, seed=seed)
+    return ground_truth_in_field(ckpt, truth, device)
+
+
+def prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], force: bool, device: str,
+                     eval_points: int, seed: int, reporter: Reporter, show_status: bool,
+                     compile_field: bool = False) -> tuple[Any, Any, Any]:
+    """Checks and loading shared by evaluate and sweep-sigma: (checkpoint, truth, device)."""
+    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.io.atomic import check_output_path
+
+    for path in outputs:
+        check_output_path(path, force)
+    if not mesh.exists():
+        raise HnfFileNotFoundError(f"mesh {mesh} does not exist; check the path")
+    torch_device = resolve_device(device)
+    ckpt = load_checkpoint(checkpoint, torch_device)
+    ckpt.field = maybe_compiled(ckpt.field, compile_field)
+    truth = load_truth(ckpt, mesh, eval_points, seed, torch_device, reporter, show_status)
+    return ckpt, truth, torch_device
+
+
+# --------------------------------------------------------------------------- resume states
+
+
+def resume_state_path(output: Path, resume: bool, save_every: int, reporter: Reporter) -> Path | None:
+    """OUTPUT.resume when the job saves or resumes states, else None."""
+    from hnf_cli.training.resume import resume_path
+
+    if save_every < 0:
+        raise HnfUsageError(f"--save-every must be >= 0, got {save_every}")
+    path = resume_path(output)
+    if resume and not path.exists():
+        raise HnfError(f"--resume: no resume state {path} (the run finished, or never saved one); "
+                       "run without --resume")
+    if not resume and path.exists():
+        path.unlink()  # a stale state of an earlier run must not be resumed by accident later
+    if resume:
+        reporter.note(f"resuming from {path}")
+    return path if (resume or save_every > 0) else None
+
+
+def finish_resume_state(path: Path | None) -> None:
+    """Remove the resume state of a finished job."""
+    from hnf_cli.training.resume import remove_resume_state
+
+    if path is not None:
+        remove_resume_state(path)

@@ -1,0 +1,92 @@
+"""The ``hnf finetune`` job: fine-tune a field so that its own autodiff normals become accurate."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hnf_cli.jobs.common import (
+    SILENT,
+    Reporter,
+    check_seed,
+    finish_resume_state,
+    load_truth,
+    resolve_device,
+    resume_state_path,
+)
+
+
+@dataclass
+class FinetuneReport:
+    """What :func:`finetune_field` wrote and measured."""
+
+    output: Path
+    """The fine-tuned checkpoint written."""
+    sha256: str
+    result: Any
+    """The :class:`~hnf_cli.training.finetune.FinetuneResult` (members, chosen one, errors)."""
+    report: dict[str, Any]
+    """The report the CLI prints: chosen parameter, AD angle before/after, members, timings."""
+
+
+def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *, sigmas: tuple[float, ...] = (1e-2,),
+                   target: str = "polyfit", hs: tuple[float, ...] = (2 / 128,), steps: int = 400, lr: float = 2e-3,
+                   lr_final: float | None = None, fresh_consistency: float = 0.0, lam: float = 3e-4,
+                   batch: int = 4096, pool_size: int = 2**18, k: int = 64, sampler: str = "shared",
+                   mesh: Path | None = None, eval_points: int = 8192, plot: Path | None = None,
+                   resume: bool = False, save_every: int = 100, seed: int = 0, device: str = "cpu",
+                   compile_field: bool = False, force: bool = False, reporter: Reporter = SILENT) -> FinetuneReport:
+    """Fine-tune the field of ``checkpoint`` (M) with loss |F - M|^2 + lam ||grad_AD F - grad_hat M||^2.
+
+    One ensemble member per sigma (``target="polyfit"``) or FD step h (``"fd"``), lengths in
+    the normalised frame; the best member is kept, judged by AD normal error against ``mesh``
+    (else by agreement with M's polynomial-fit normals). ``plot`` writes each member's error
+    against wall time as a PNG.
+    """
+    from hnf_cli.fields.checkpoint import load_checkpoint, save_checkpoint
+    from hnf_cli.io.atomic import check_output_path
+    from hnf_cli.training.finetune import FinetuneConfig, finetune, finetuned_checkpoint, plot_accuracy_vs_time
+
+    output = Path(output)
+    started = time.perf_counter()
+    check_seed(seed)
+    config = FinetuneConfig(sigmas=sigmas, target=target, hs=hs, steps=steps, lr=lr, lr_final=lr_final, lam=lam,
+                            fresh_consistency=fresh_consistency, batch=batch, pool_size=pool_size, k=k,
+                            sampler=sampler, seed=seed).validated()
+    check_output_path(output, force)
+    if plot is not None:
+        check_output_path(plot, force)
+    torch_device = resolve_device(device)
+    parent = load_checkpoint(checkpoint, torch_device)
+    state = resume_state_path(output, resume, save_every, reporter)
+    settings = {"parent_sha256": parent.sha256, "mesh": None if mesh is None else str(mesh),
+                "eval_points": eval_points, "device": str(torch_device)}
+    reference = load_truth(parent, mesh, eval_points, seed, torch_device, reporter) if mesh is not None else None
+    members = len(config.members)
+    with reporter.bar("fine-tuning", members * config.steps, extra="loss {task.fields[loss]:.3e}") as update:
+        def progress(member: int, step: int, value_term: float, gradient_term: float) -> None:
+            if step % 5 == 0 or step == config.steps:
+                update(member * config.steps + step, loss=value_term + config.lam * gradient_term)
+
+        result = finetune(parent, config, reference=reference, progress=progress, status=reporter.note,
+                          state_path=state, save_every=save_every, settings=settings, compile_field=compile_field)
+    sha = save_checkpoint(finetuned_checkpoint(result, parent), output, force=force)
+    finish_resume_state(state)
+    summary = result.to_dict()
+    report = {"output": str(output), "sha256": sha, "parent": str(checkpoint), "parent_sha256": parent.sha256,
+              "target": result.target, "chosen": {result.parameter: result.value}, "criterion": result.criterion,
+              "ad_angle_before_deg": result.pre_error, "ad_angle_after_deg": result.error,
+              "improved": result.improved, "seconds": result.seconds,
+              "total_seconds": time.perf_counter() - started,
+              "members": [{m["parameter"]: m["value"], "ad_angle_deg": m["error"], "seconds": m["seconds"],
+                           "seconds_per_step": m["seconds_per_step"], "curve": m["curve"]}
+                          for m in summary["members"]]}
+    if plot is not None:
+        plot_accuracy_vs_time(result, plot, force=force)
+        report["plot"] = str(plot)
+    if not result.improved:
+        reporter.warn("the fine-tuned field's autodiff normals are not better than the input's; try more --steps "
+                      "or a lower --lr")
+    return FinetuneReport(output=output, sha256=sha, result=result, report=report)

@@ -1,0 +1,155 @@
+"""The ``hnf normals`` and ``hnf curvature`` jobs: an operator at query points of a checkpoint's
+field, written as a points file with a JSON report beside it."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hnf_cli.errors import HnfUsageError
+from hnf_cli.jobs.common import (
+    BYTES_PER_CURVATURE_POINT,
+    BYTES_PER_NORMALS_POINT,
+    SILENT,
+    Reporter,
+    check_memory,
+    check_reference_mesh,
+    check_seed,
+    maybe_compiled,
+    resolve_device,
+    warn_if_other_mesh,
+)
+
+
+@dataclass
+class QueryReport:
+    """What :func:`query_normals` / :func:`query_curvature` computed and wrote."""
+
+    output: str
+    """The points file written (``"-"``: standard output)."""
+    report_path: Path | None
+    """The JSON report written beside it (None with ``"-"``)."""
+    points: np.ndarray
+    """Query points ``(N, m)`` in the source (mesh) frame."""
+    values: dict[str, np.ndarray]
+    """Per-point datasets in the source frame (``normals``, ``sdf``, the curvature quantity)."""
+    report: dict[str, Any]
+    """The report: settings, timings, |grad| statistics, accuracy when a reference is known."""
+
+
+def query_normals(checkpoint: str | Path, output: str | None = None, *, options: Any = None,
+                  points: str | None = None, n: int = 4096, mesh: Path | None = None, device: str = "cpu",
+                  compile_field: bool = False, force: bool = False, reporter: Reporter = SILENT) -> QueryReport:
+    """Normals of a checkpoint's field at ``points`` (a file, mesh frame) or ``n`` points on its zero
+    level set, by ``options`` (:class:`~hnf_cli.query.OperatorOptions`; lengths in the normalised frame)."""
+    return _query("normals", Path(checkpoint), output, points, n, options, None, device, force, reporter,
+                  mesh=mesh, compile_field=compile_field)
+
+
+def query_curvature(checkpoint: str | Path, output: str | None = None, *, quantity: str = "mean",
+                    options: Any = None, points: str | None = None, n: int = 4096, mesh: Path | None = None,
+                    device: str = "cpu", compile_field: bool = False, force: bool = False,
+                    colormap: bool = True, reporter: Reporter = SILENT) -> QueryReport:
+    """Curvature ``quantity`` (mean, gaussian, laplacian, principal, hessian) of a checkpoint's field,
+    in the source frame's units, at the points :func:`query_normals` would use."""
+    return _query("curvature", Path(checkpoint), output, points, n, options, quantity, device, force, reporter,
+                  colormap=colormap, mesh=mesh, compile_field=compile_field)
+
+
+def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, n: int, opts: Any,
+           quantity: str | None, device: str, force: bool, reporter: Reporter, colormap: bool = True,
+           mesh: Path | None = None, compile_field: bool = False) -> QueryReport:
+    """Shared body of `normals` and `curvature`: points, operator, frames, files, report."""
+    from hnf_cli import __version__
+    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.io.atomic import check_output_path
+    from hnf_cli.io.outputs import write_json_report, write_output
+    from hnf_cli.query import (
+        OperatorOptions,
+        analytic_accuracy,
+        check_options,
+        compute_curvature,
+        compute_normals,
+        gradient_norm_stats,
+        query_points,
+        to_source_frame,
+    )
+
+    opts = opts if opts is not None else OperatorOptions()
+    check_options(opts, quantity=quantity)
+    check_seed(opts.seed)
+    if points is None:
+        if n <= 0:
+            raise HnfUsageError(f"--n must be a positive number of points, got {n}")
+        check_memory(f"--n {n}", n * (BYTES_PER_CURVATURE_POINT if quantity else BYTES_PER_NORMALS_POINT),
+                     "use fewer points, or run several jobs with different --seed")
+    if mesh is not None:
+        check_reference_mesh(mesh)
+    out = output if output is not None else f"{checkpoint.stem}-{kind}.h5"
+    to_stdout = out == "-"
+    report_path = None if to_stdout else Path(out).with_suffix(".report.json")
+    if not to_stdout:
+        check_output_path(out, force)
+        check_output_path(report_path, force)
+    torch_device = resolve_device(device)
+    ckpt = load_checkpoint(checkpoint, torch_device)
+    ckpt.field = maybe_compiled(ckpt.field, compile_field)
+    started = time.perf_counter()
+    pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
+    with reporter.bar(kind, len(pts)) as update:
+        if quantity is None:
+            results = compute_normals(ckpt.field, pts, opts, progress=update)
+        else:
+            results = compute_curvature(ckpt.field, pts, quantity, opts, progress=update)
+    seconds = time.perf_counter() - started
+    source_points, datasets = to_source_frame(ckpt, pts, results, quantity)
+    report = {
+        "command": kind, "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256,
+        "output": out, "points": int(len(pts)), "points_from": origin,
+        **({"quantity": quantity} if quantity else {}), "settings": opts.to_attrs(),
+        "device": str(torch_device), "seconds": seconds, "points_per_second": len(pts) / max(seconds, 1e-9),
+        "gradient_norm": gradient_norm_stats(results["gradient"]),
+    }
+    accuracy = analytic_accuracy(ckpt, pts, results, quantity)
+    if mesh is not None:
+        accuracy = _mesh_accuracy(ckpt, mesh, source_points, datasets, quantity, reporter)
+    if accuracy is not None:
+        report["accuracy"] = accuracy
+    if quantity is not None and results[quantity].ndim == 1:
+        value = datasets[next(iter(datasets))]
+        finite = value[np.isfinite(value)]
+        report["value_stats"] = {"mean": float(finite.mean()) if len(finite) else float("nan"),
+                                 "median": float(np.median(finite)) if len(finite) else float("nan"),
+                                 "non_finite": int(len(value) - len(finite))}
+    attrs = {"command": kind, **opts.to_attrs(), "checkpoint_sha256": ckpt.sha256, "hnf_version": __version__,
+             "frame": "source (mesh) frame; sigma and h in the normalised frame", "points_from": origin,
+             **({"quantity": quantity} if quantity else {})}
+    write_output(out, points=source_points, values=datasets, attrs=attrs, force=force,
+                 color_by="auto" if colormap else None)
+    if report_path is not None:
+        write_json_report(report_path, report, force=force)
+        report["report"] = str(report_path)
+    return QueryReport(output=out, report_path=report_path, points=source_points, values=datasets, report=report)
+
+
+def _mesh_accuracy(ckpt: Any, mesh: Path, source_points: np.ndarray, datasets: dict, quantity: str | None,
+                   reporter: Reporter) -> dict:
+    """Errors against the mesh's ground truth at each point's closest mesh point."""
+    from hnf_cli.evaluation.ground_truth import ground_truth_at_points, load_mesh_arrays
+    from hnf_cli.evaluation.metrics import curvature_metrics, normal_metrics
+
+    warn_if_other_mesh(ckpt, mesh, reporter)
+    vertices, faces = load_mesh_arrays(mesh)
+    truth = ground_truth_at_points(vertices, faces, source_points)
+    accuracy = {"reference": f"mesh {mesh} (closest point)", "normals": normal_metrics(datasets["normals"],
+                                                                                       truth["normals"]),
+                "distance_to_mesh_mean": float(truth["distance"].mean())}
+    if quantity == "mean":
+        # RRE in the normalised frame, as in the paper and `hnf evaluate`
+        accuracy["mean_curvature"] = curvature_metrics(datasets["mean_curvature"] / ckpt.scale,
+                                                       truth["mean_curvature"] / ckpt.scale)
+    return accuracy
