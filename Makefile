@@ -140,7 +140,7 @@ table1: $(T1)/table1.md
 .PRECIOUS: $(T1)/%.ckpt
 
 $(T1)/table1.md: $(SHAPES:%=$(T1)/%.eval.json)
-	$(BIN)/python -m hnf_cli.evaluation.tables table1 $@ $^
+	$(BIN)/python benchmarks/tables.py table1 $@ $^
 
 $(T1)/%.ckpt: | $(MESHES)/%.obj
 	@mkdir -p $(T1)
@@ -187,7 +187,7 @@ table2: $(T2)/table2.md
 .PRECIOUS: $(T2)/%.pre.ckpt $(T2)/%.eikonal.ckpt $(T2)/%.fd-eikonal.ckpt $(T2)/%.ft-polyfit.ckpt $(T2)/%.ft-fd.ckpt
 
 $(T2)/table2.md: $(foreach s,$(TABLE2_SHAPES),$(T2_VARIANTS:%=$(T2)/$(s).%.eval.json))
-	$(BIN)/python -m hnf_cli.evaluation.tables table2 $@ $(T2) $(TABLE2_SHAPES)
+	$(BIN)/python benchmarks/tables.py table2 $@ $(T2) $(TABLE2_SHAPES)
 
 $(T2)/%.pre.ckpt: | $(MESHES)/%.obj
 	@mkdir -p $(T2)

@@ -1,10 +1,22 @@
-"""Table assembly from evaluate reports."""
+"""Table assembly from evaluate reports (hnf_cli.evaluation.tables and the benchmarks/tables.py script)."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
+from pathlib import Path
 
-from hnf_cli.evaluation.tables import main, table1_markdown
+from hnf_cli.evaluation.tables import table1_markdown
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "tables.py"
+
+
+def main(argv: list[str]) -> int:
+    """``python benchmarks/tables.py ARGV``, in this process."""
+    spec = importlib.util.spec_from_file_location("bench_tables", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main(argv)
 
 
 def _report(ad, fd, poly, rre_fd, rre_poly):
@@ -36,3 +48,10 @@ def test_table1_means_and_claims(tmp_path):
         paths.append(str(path))
     assert main(["table1", str(tmp_path / "t.md"), *paths]) == 0
     assert (tmp_path / "t.md").read_text().startswith("# Table 1")
+
+
+def test_table2_without_reports_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "t2.md"
+    assert main(["table2", str(out), str(tmp_path), "bunny", "cow"]) == 1
+    assert "no evaluation reports" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

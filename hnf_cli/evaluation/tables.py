@@ -1,7 +1,10 @@
 """Assemble per-shape ``hnf evaluate`` reports into the paper's tables (Markdown).
 
-    python -m hnf_cli.evaluation.tables table1 OUT.md SHAPE.eval.json ...
-    python -m hnf_cli.evaluation.tables table2 OUT.md DIR SHAPE ...
+The command line that writes them (``make table1``, ``make table2``) is
+``benchmarks/tables.py``:
+
+    python benchmarks/tables.py table1 OUT.md SHAPE.eval.json ...
+    python benchmarks/tables.py table2 OUT.md DIR SHAPE ...
 
 Table 1 layout (the paper's appendix table): per shape L2, Ang, AA@1, AA@2 for AD, FD
 and Ours (polynomial fit) with the chosen h and sigma, RRE for FD and Ours, then a mean
@@ -11,9 +14,10 @@ row; the summary below adds GAD, SFD and SFD_256 averaged over the shapes (Table
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Any
+
+from hnf_cli.io.atomic import atomic_output
 
 NORMAL_COLUMNS = ("l2", "ang_deg", "aa1", "aa2")
 
@@ -228,10 +232,9 @@ def plot_table2_curves(runs: dict[str, dict[str, dict[str, Any] | None]],
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110)
+    with atomic_output(path, force=True) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    tmp.replace(path)
     return path
 
 
@@ -243,53 +246,36 @@ def _load_json(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def table2_main(out: Path, directory: Path, shapes: list[str]) -> int:
+def load_table2_reports(directory: Path, shapes: list[str]) -> tuple[dict[str, dict[str, dict[str, Any]]],
+                                                                     dict[str, dict[str, dict[str, Any] | None]]]:
+    """Per shape and variant, the ``hnf evaluate`` report (present ones only) and the job's run report."""
     evals = {s: {v: r for v, _ in TABLE2_VARIANTS if (r := _load_json(directory / f"{s}.{v}.eval.json"))}
              for s in shapes}
     runs = {s: {v: _load_json(directory / f"{s}.{v}.run.json") for v, _ in TABLE2_VARIANTS} for s in shapes}
+    return evals, runs
+
+
+def table2_document(evals: dict[str, dict[str, dict[str, Any]]],
+                    runs: dict[str, dict[str, dict[str, Any] | None]]) -> str | None:
+    """Table 2 with its title and legend; None without any evaluation report."""
     first = next((r for v in evals.values() for r in v.values()), None)
     if first is None:
-        print(f"no evaluation reports in {directory}", file=sys.stderr)
-        return 1
-    header = (f"# Table 2: effect of fine-tuning ({len(shapes)} shapes, {first.get('eval_points')} evaluation "
+        return None
+    header = (f"# Table 2: effect of fine-tuning ({len(evals)} shapes, {first.get('eval_points')} evaluation "
               "points per shape)\n\n"
               "Autodiff surface normals of each model (L2, mean angle, AA@1/AA@2 against area-weighted vertex "
               "normals) and its marching-cubes surface (Chamfer distance in the normalised frame, F-score). "
               "* = trained from scratch with the regulariser; fine-tuning starts from the pre-trained field. "
               "Wall time of the job that made the model on this machine.\n\n")
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(header + table2_markdown(evals, runs))
-    tmp.replace(out)
-    plot = plot_table2_curves(runs, evals, out.with_name(out.stem + "-curves.png"))
-    print(out.read_text())
-    if plot is not None:
-        print(f"accuracy-vs-time plot: {plot}")
-    return 0
+    return header + table2_markdown(evals, runs)
 
 
-def main(argv: list[str]) -> int:
-    if len(argv) >= 4 and argv[0] == "table2":
-        return table2_main(Path(argv[1]), Path(argv[2]), argv[3:])
-    if len(argv) < 3 or argv[0] != "table1":
-        print("usage: python -m hnf_cli.evaluation.tables table1 OUT.md REPORT.json ...\n"
-              "       python -m hnf_cli.evaluation.tables table2 OUT.md DIR SHAPE ...", file=sys.stderr)
-        return 2
-    out = Path(argv[1])
-    paths = [Path(p) for p in argv[2:]]
-    reports = [json.loads(p.read_text()) for p in paths]
-    names = [p.name.split(".")[0] for p in paths]
+def table1_document(reports: list[dict[str, Any]], names: list[str]) -> str:
+    """Table 1 with its title and legend, for one ``hnf evaluate`` report per shape."""
     settings = reports[0].get("settings", {})
     header = (f"# Table 1: operator accuracy ({len(reports)} shapes, {reports[0].get('eval_points')} evaluation "
               f"points per shape, k = {settings.get('k')}, sampler {settings.get('sampler')})\n\n"
               "Normals: L2, mean angle (deg), AA@1/AA@2 (%) against area-weighted vertex normals; curvature: "
               "mean RRE of the mean curvature in the normalised frame against the cotangent ground truth. "
               "h and sigma chosen per shape by `hnf sweep-sigma`.\n\n")
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(header + table1_markdown(reports, names))
-    tmp.replace(out)
-    print(out.read_text())
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))
+    return header + table1_markdown(reports, names)
