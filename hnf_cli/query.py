@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +24,7 @@ from hnf_cli.fields.level_set import sample_zero_level_set
 from hnf_cli.io.points import check_in_domain, read_points
 from hnf_cli.operators import CURVATURE_METHODS, CURVATURE_QUANTITIES, GRADIENT_METHODS, curvature, gradient
 from hnf_cli.operators.engine import run_chunked
-from hnf_cli.operators.methods import MIN_LENGTH, check_degree, check_length
+from hnf_cli.operators.methods import MIN_LENGTH, OperatorOptions, check_degree, check_length
 from hnf_cli.operators.sampling import check_sampler
 
 __all__ = ["MIN_LENGTH", "OperatorOptions", "check_length", "check_options", "compute_curvature",
@@ -37,32 +36,6 @@ Progress = Callable[[int], object]
 QUANTITY_SCALE_POWER = {"mean": 1, "gaussian": 2, "laplacian": 1, "principal": 1, "hessian": 1}
 QUANTITY_DATASET = {"mean": "mean_curvature", "gaussian": "gaussian_curvature", "laplacian": "laplacian",
                     "principal": "principal_curvatures", "hessian": "hessian"}
-
-
-@dataclass(frozen=True)
-class OperatorOptions:
-    """How to differentiate: method and its parameters (lengths in the normalised frame)."""
-
-    method: str = "polyfit"
-    """polyfit | ad | fd | gad | sfd (normals); polyfit | fd | ad (curvature)."""
-    sigma: float = 1e-2
-    """Std of the Gaussian samples (polyfit, gad), normalised units."""
-    h: float = 2 / 128
-    """Finite-difference step (fd, sfd), normalised units."""
-    k: int = 256
-    """Samples per query (polyfit, gad)."""
-    sampler: str = "iid"
-    """iid | sobol | shared."""
-    degree: int = 1
-    """Polynomial degree of the normals fit (1 linear, 2 quadratic)."""
-    samples: int = 1
-    """Random directions averaged by sfd (256 gives SFD_256)."""
-    seed: int = 0
-    chunk: int | None = None
-    max_memory_mb: float | None = None
-
-    def to_attrs(self) -> dict[str, Any]:
-        return {k: ("none" if v is None else v) for k, v in asdict(self).items()}
 
 
 def query_points(checkpoint: Checkpoint, *, points_path: str | Path | None, n: int | None, seed: int,
@@ -113,9 +86,7 @@ def compute_normals(field: torch.nn.Module, points: torch.Tensor, opts: Operator
                     progress: Progress | None = None) -> dict[str, torch.Tensor]:
     """Gradient (N, m), unit normals and field values at ``points`` (normalised frame)."""
     check_options(opts)
-    grad = gradient(field, points, opts.method, sigma=opts.sigma, h=opts.h, k=opts.k, sampler=opts.sampler,
-                    seed=opts.seed, degree=opts.degree, samples=opts.samples, chunk=opts.chunk,
-                    max_memory_mb=opts.max_memory_mb, progress=progress)
+    grad = gradient(field, points, **opts.gradient_options(), progress=progress)
     return {"gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
             "sdf": field_values(field, points)}
 
@@ -124,9 +95,7 @@ def compute_curvature(field: torch.nn.Module, points: torch.Tensor, quantity: st
                       progress: Progress | None = None) -> dict[str, torch.Tensor]:
     """A curvature quantity, the gradient of the same fit, normals and field values."""
     check_options(opts, quantity=quantity)
-    values, grad = curvature(field, points, quantity, opts.method, sigma=opts.sigma, h=opts.h, k=opts.k,
-                             sampler=opts.sampler, seed=opts.seed, chunk=opts.chunk,
-                             max_memory_mb=opts.max_memory_mb, progress=progress)
+    values, grad = curvature(field, points, quantity, **opts.curvature_options(), progress=progress)
     return {quantity: values, "gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
             "sdf": field_values(field, points)}
 

@@ -21,7 +21,7 @@ from hnf_cli.fields.checkpoint import Checkpoint
 from hnf_cli.io.points import check_in_domain
 from hnf_cli.operators import curvature as curvature_operator
 from hnf_cli.operators import gradient
-from hnf_cli.operators.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, parse_methods
+from hnf_cli.operators.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, OperatorOptions, parse_methods
 
 __all__ = ["MESH_CURVATURE_METHODS", "NORMAL_METHODS", "GroundTruthInField", "MethodSettings", "evaluate_curvature",
            "evaluate_methods", "evaluate_normals", "ground_truth_in_field", "markdown_table", "normal_gradient",
@@ -52,6 +52,15 @@ class MethodSettings:
         return {"polyfit": self.polyfit_sigma, "gad": self.gad_sigma, "fd": self.fd_h, "sfd": self.sfd_h,
                 "sfd256": self.sfd_h}.get(method)
 
+    def operator_options(self, method: str, target: str = "normals", value: float | None = None) -> OperatorOptions:
+        """The options of one ``method`` (a name of :data:`NORMAL_METHODS`) for ``target``, with
+        length ``value`` (default: this method's length in these settings)."""
+        entry = METHODS[method]
+        value = self.value(method, target) if value is None else value
+        lengths = {entry.parameter: value} if entry.parameter is not None else {}
+        return OperatorOptions(method=entry.base, samples=entry.samples, k=self.k, sampler=self.sampler,
+                               degree=self.degree, seed=self.seed, chunk=self.chunk, **lengths)
+
 
 @dataclass
 class GroundTruthInField:
@@ -74,8 +83,8 @@ def ground_truth_in_field(checkpoint: Checkpoint, ground_truth: dict[str, np.nda
 def normal_gradient(field: Callable, points: torch.Tensor, method: str, value: float | None,
                     settings: MethodSettings, progress: Progress | None = None) -> torch.Tensor:
     """Gradient (N, 3) by one of :data:`NORMAL_METHODS` with length parameter ``value``."""
-    return gradient(field, points, **METHODS[method].gradient_options(value), k=settings.k, sampler=settings.sampler,
-                    seed=settings.seed, degree=settings.degree, chunk=settings.chunk, progress=progress)
+    options = settings.operator_options(method, value=value)
+    return gradient(field, points, **options.gradient_options(), progress=progress)
 
 
 def evaluate_normals(field: Callable, truth: GroundTruthInField, method: str, value: float | None,
@@ -93,9 +102,8 @@ def evaluate_curvature(field: Callable, truth: GroundTruthInField, method: str, 
                        settings: MethodSettings, progress: Progress | None = None) -> dict[str, Any]:
     """Mean-curvature RRE metrics and seconds of the FD or polynomial-fit operator."""
     start = time.perf_counter()
-    kwargs: dict[str, Any] = {METHODS[method].parameter: value}
-    values, _ = curvature_operator(field, truth.points, "mean", method, k=settings.k, sampler=settings.sampler,
-                                   seed=settings.seed, chunk=settings.chunk, progress=progress, **kwargs)
+    options = settings.operator_options(method, "curvature", value)
+    values, _ = curvature_operator(field, truth.points, "mean", **options.curvature_options(), progress=progress)
     seconds = time.perf_counter() - start
     metrics = curvature_metrics(values.detach().double().cpu().numpy(), truth.mean_curvature)
     return {"method": method, "target": "curvature", "parameter": METHODS[method].parameter, "value": value,

@@ -15,7 +15,7 @@ with :func:`check_length` (at least :data:`MIN_LENGTH`, at most the domain's hal
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 from hnf_cli.errors import HnfUsageError
@@ -29,6 +29,7 @@ __all__ = [
     "METHODS",
     "MIN_LENGTH",
     "NORMAL_METHODS",
+    "OperatorOptions",
     "SAMPLERS",
     "SWEPT_NORMAL_METHODS",
     "Method",
@@ -69,13 +70,6 @@ class Method:
         """The gradient operator behind this method."""
         return self.operator or self.name
 
-    def gradient_options(self, value: float | None) -> dict[str, Any]:
-        """Keywords of :func:`~hnf_cli.operators.gradient` for length ``value``: base method, sigma/h, samples."""
-        options: dict[str, Any] = {"method": self.base, "samples": self.samples}
-        if self.parameter is not None:
-            options[self.parameter] = value
-        return options
-
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("ad", "AD", "autodiff", None, None, curvature=True),
@@ -102,6 +96,44 @@ DEGREES: tuple[int, ...] = (1, 2)
 
 assert set(CURVATURE_METHODS) == {m.name for m in METHODS.values() if m.curvature}
 assert all(METHODS[m].parameter for m in SWEPT_NORMAL_METHODS)
+
+@dataclass(frozen=True)
+class OperatorOptions:
+    """How to differentiate: method and its parameters (lengths in the normalised frame)."""
+
+    method: str = "polyfit"
+    """polyfit | ad | fd | gad | sfd (normals); polyfit | fd | ad (curvature)."""
+    sigma: float = METHODS["polyfit"].default
+    """Std of the Gaussian samples (polyfit, gad), normalised units."""
+    h: float = METHODS["fd"].default
+    """Finite-difference step (fd, sfd), normalised units."""
+    k: int = 256
+    """Samples per query (polyfit, gad)."""
+    sampler: str = "iid"
+    """iid | sobol | shared."""
+    degree: int = 1
+    """Polynomial degree of the normals fit (1 linear, 2 quadratic)."""
+    samples: int = 1
+    """Random directions averaged by sfd (256 gives SFD_256)."""
+    seed: int = 0
+    chunk: int | None = None
+    max_memory_mb: float | None = None
+
+    def to_attrs(self) -> dict[str, Any]:
+        return {k: ("none" if v is None else v) for k, v in asdict(self).items()}
+
+    def gradient_options(self) -> dict[str, Any]:
+        """Keywords of :func:`~hnf_cli.operators.gradient` (it ignores what ``method`` does not use)."""
+        return {"method": self.method, "sigma": self.sigma, "h": self.h, "k": self.k, "sampler": self.sampler,
+                "seed": self.seed, "degree": self.degree, "samples": self.samples, "chunk": self.chunk,
+                "max_memory_mb": self.max_memory_mb}
+
+    def curvature_options(self) -> dict[str, Any]:
+        """Keywords of :func:`~hnf_cli.operators.curvature` (no degree: its fit is quadratic)."""
+        return {"method": self.method, "sigma": self.sigma, "h": self.h, "k": self.k, "sampler": self.sampler,
+                "seed": self.seed, "chunk": self.chunk, "max_memory_mb": self.max_memory_mb}
+
+
 
 MIN_LENGTH = 1e-6
 """Smallest accepted sigma / h (normalised frame): below it the field's float32 coordinates
