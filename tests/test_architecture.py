@@ -1,0 +1,38 @@
+"""docs/architecture.md's tree names every module of hnf_cli, and no module exceeds 600 lines."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MAX_LINES = 600
+
+
+def _tree_modules() -> set[str]:
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    tree = text.split("## Tree", 1)[1].split("```")[1]
+    folders: list[str] = []
+    modules = set()
+    for line in tree.splitlines():
+        match = re.match(r"^( *)(\S+)", line)
+        if not match:
+            continue
+        depth, name = len(match.group(1)) // 2, match.group(2)
+        folders = folders[:depth]
+        if name.endswith("/"):
+            folders.append(name.rstrip("/"))
+        elif name.endswith(".py"):
+            modules.add("/".join([*folders, name]))
+    return modules
+
+
+def test_the_tree_matches_the_package():
+    actual = {str(p.relative_to(ROOT)) for p in (ROOT / "hnf_cli").rglob("*.py")}
+    assert _tree_modules() == actual
+
+
+def test_no_module_over_600_lines():
+    long = {str(p.relative_to(ROOT)): n for p in (ROOT / "hnf_cli").rglob("*.py")
+            if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert long == {}
