@@ -22,9 +22,9 @@ from hnf_cli.errors import HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint
 from hnf_cli.fields.level_set import sample_zero_level_set
 from hnf_cli.io.points import check_in_domain, read_points
+from hnf_cli.methods import MIN_LENGTH, OperatorOptions, check_degree, check_length
 from hnf_cli.operators import CURVATURE_METHODS, CURVATURE_QUANTITIES, GRADIENT_METHODS, curvature, gradient
 from hnf_cli.operators.engine import run_chunked
-from hnf_cli.operators.methods import MIN_LENGTH, OperatorOptions, check_degree, check_length
 from hnf_cli.operators.sampling import check_sampler
 
 __all__ = ["MIN_LENGTH", "OperatorOptions", "check_length", "check_options", "compute_curvature",

@@ -1,4 +1,4 @@
-"""docs/architecture.md's tree names every module of hnf_cli, and no module exceeds 600 lines."""
+"""docs/architecture.md's tree names every module of hnf_cli, no module exceeds 600 lines, the CLI loads lazily."""
 
 from __future__ import annotations
 
@@ -36,3 +36,13 @@ def test_no_module_over_600_lines():
     long = {str(p.relative_to(ROOT)): n for p in (ROOT / "hnf_cli").rglob("*.py")
             if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert long == {}
+
+
+def test_the_command_line_imports_no_torch():
+    """`hnf --help` stays fast: the app, its options and the method registry import neither torch nor numpy."""
+    import subprocess
+    import sys
+
+    code = "import sys, hnf_cli.cli; print(sorted(m for m in ('torch', 'numpy') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

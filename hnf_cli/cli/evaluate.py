@@ -21,7 +21,7 @@ from hnf_cli.cli.options import (
     SeedOpt,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
-from hnf_cli.operators.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, SWEPT_NORMAL_METHODS
+from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, SWEPT_NORMAL_METHODS
 
 POLYFIT, GAD, FD, SFD = (METHODS[name] for name in ("polyfit", "gad", "fd", "sfd"))
 SWEPT_HELP = (", ".join(f"{name} ({METHODS[name].parameter})" for name in SWEPT_NORMAL_METHODS)

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from hnf_cli.errors import HnfUsageError
-from hnf_cli.operators.methods import method_help
+from hnf_cli.methods import method_help
 
 SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for every random choice (weights, samples).")]
 DeviceOpt = Annotated[str, typer.Option("--device", help="cpu, cuda or cuda:N.")]

@@ -10,7 +10,7 @@ import typer
 
 from hnf_cli.cli.options import CompileOpt, DeviceOpt, ForceOpt, JsonOpt, KOpt, QuietOpt, SamplerOpt, SeedOpt
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
-from hnf_cli.operators.methods import METHODS, NORMAL_METHODS
+from hnf_cli.methods import METHODS, NORMAL_METHODS
 
 POLYFIT, GAD, FD, SFD = (METHODS[name] for name in ("polyfit", "gad", "fd", "sfd"))
 

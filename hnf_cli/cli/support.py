@@ -26,7 +26,7 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM turned into an exception, so cleanup (temporary outputs) runs as for Ctrl-C.
 
     A :class:`KeyboardInterrupt` subclass: ``except Exception`` in library code does not
-    swallow it, while ``except BaseException`` cleanup (:func:`~hnf_cli.io.outputs.atomic_output`)
+    swallow it, while ``except BaseException`` cleanup (:func:`~hnf_cli.io.atomic.atomic_output`)
     still runs.
     """
 

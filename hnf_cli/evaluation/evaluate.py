@@ -19,9 +19,9 @@ import torch
 from hnf_cli.evaluation.metrics import curvature_metrics, normal_metrics
 from hnf_cli.fields.checkpoint import Checkpoint
 from hnf_cli.io.points import check_in_domain
+from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, OperatorOptions, parse_methods
 from hnf_cli.operators import curvature as curvature_operator
 from hnf_cli.operators import gradient
-from hnf_cli.operators.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, OperatorOptions, parse_methods
 
 __all__ = ["MESH_CURVATURE_METHODS", "NORMAL_METHODS", "GroundTruthInField", "MethodSettings", "evaluate_curvature",
            "evaluate_methods", "evaluate_normals", "ground_truth_in_field", "markdown_table", "normal_gradient",

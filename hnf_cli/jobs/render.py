@@ -14,7 +14,7 @@ import numpy as np
 
 from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
 from hnf_cli.jobs.common import SILENT, Reporter, maybe_compiled, require_positive, resolve_device, warn_if_other_mesh
-from hnf_cli.operators.methods import METHODS
+from hnf_cli.methods import METHODS
 
 DEPTH_TOLERANCE = 0.02
 """Largest depth difference (normalised frame) between the field's and the mesh's hit for
@@ -70,7 +70,7 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
     from hnf_cli.fields.checkpoint import load_checkpoint
     from hnf_cli.io.atomic import atomic_output, check_output_path
     from hnf_cli.io.encode import to_jsonable
-    from hnf_cli.operators.methods import METHODS, check_degree, check_fit_k, check_length, parse_methods
+    from hnf_cli.methods import METHODS, check_degree, check_fit_k, check_length, parse_methods
     from hnf_cli.operators.sampling import check_sampler
 
     # ---- every check before any work

@@ -5,11 +5,12 @@ Every operator is a plain function ``(field, points, *, options) -> tensor`` whe
 values and ``points`` is ``(N, m)``.  The dispatchers :func:`gradient` and
 :func:`curvature` (:mod:`~hnf_cli.operators.dispatch`) are the entry points the CLI uses;
 they chunk through :func:`~hnf_cli.operators.engine.run_chunked`. The registry of
-operator names, labels and length parameters is :mod:`~hnf_cli.operators.methods`.
+operator names, labels and length parameters is :mod:`~hnf_cli.methods`.
 """
 
 from __future__ import annotations
 
+from hnf_cli.methods import CURVATURE_METHODS, GRADIENT_METHODS, METHODS
 from hnf_cli.operators.baselines import (
     autodiff_gradient,
     autodiff_hessian,
@@ -27,7 +28,6 @@ from hnf_cli.operators.curvature import (
 )
 from hnf_cli.operators.dispatch import CURVATURE_QUANTITIES, curvature, gradient
 from hnf_cli.operators.engine import check_points, chunk_size, run_chunked
-from hnf_cli.operators.methods import CURVATURE_METHODS, GRADIENT_METHODS, METHODS
 from hnf_cli.operators.polyfit import (
     Derivatives,
     polyfit_derivatives,

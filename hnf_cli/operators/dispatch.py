@@ -1,5 +1,5 @@
 """The dispatchers :func:`gradient` and :func:`curvature`: one entry point per derivative
-order that picks the operator by name (see :mod:`hnf_cli.operators.methods`) and chunks
+order that picks the operator by name (see :mod:`hnf_cli.methods`) and chunks
 through :func:`~hnf_cli.operators.engine.run_chunked`."""
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import torch
 
 import hnf_cli.operators.curvature as _curv
 from hnf_cli.errors import HnfUsageError
+from hnf_cli.methods import CURVATURE_METHODS, GRADIENT_METHODS
 from hnf_cli.operators.baselines import (
     ad_hessian_kernel,
     autodiff_gradient,
@@ -19,7 +20,6 @@ from hnf_cli.operators.baselines import (
     stochastic_finite_difference_gradient,
 )
 from hnf_cli.operators.engine import check_points, run_chunked
-from hnf_cli.operators.methods import CURVATURE_METHODS, GRADIENT_METHODS
 from hnf_cli.operators.polyfit import (
     check_sigma,
     fit_chunked,

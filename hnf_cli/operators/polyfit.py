@@ -29,8 +29,8 @@ from typing import NamedTuple
 import torch
 
 from hnf_cli.errors import HnfUsageError
+from hnf_cli.methods import check_fit_k
 from hnf_cli.operators.engine import check_points, run_chunked
-from hnf_cli.operators.methods import check_fit_k
 from hnf_cli.operators.sampling import OffsetSampler, make_sampler
 
 Field = Callable[[torch.Tensor], torch.Tensor]

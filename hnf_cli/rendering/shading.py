@@ -34,7 +34,7 @@ def field_normals(field: Field, points: torch.Tensor, method: str, settings: Any
     Parameters
     ----------
     method : str
-        One of :data:`hnf_cli.operators.methods.NORMAL_METHODS` (``ad``, ``fd``, ``gad``,
+        One of :data:`hnf_cli.methods.NORMAL_METHODS` (``ad``, ``fd``, ``gad``,
         ``sfd``, ``sfd256``, ``polyfit``), called through :func:`hnf_cli.operators.gradient`.
     settings : MethodSettings
         Lengths (normalised frame), ``k``, sampler, degree, seed and chunk of the operators

@@ -19,7 +19,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from hnf_cli.errors import HnfUsageError
-from hnf_cli.operators.sampling import SAMPLERS, check_sampler
 
 __all__ = [
     "CURVATURE_METHODS",
@@ -30,13 +29,11 @@ __all__ = [
     "MIN_LENGTH",
     "NORMAL_METHODS",
     "OperatorOptions",
-    "SAMPLERS",
     "SWEPT_NORMAL_METHODS",
     "Method",
     "check_degree",
     "check_fit_k",
     "check_length",
-    "check_sampler",
     "method_help",
     "parse_methods",
 ]
