@@ -36,6 +36,7 @@ from hnf_cli.evaluation.metrics import normal_metrics
 from hnf_cli.fields.checkpoint import Checkpoint
 from hnf_cli.fields.level_set import sample_zero_level_set
 from hnf_cli.geometry.sdf_samples import NEAR_SURFACE_STD, mix_counts
+from hnf_cli.methods import check_length
 from hnf_cli.operators import autodiff_gradient, finite_difference_gradient, polyfit_gradient
 from hnf_cli.operators.sampling import SAMPLERS
 from hnf_cli.training.finetune_results import FinetuneResult, MemberSummary, finetuned_checkpoint, plot_accuracy_vs_time
@@ -197,6 +198,8 @@ def _lengths(values: Iterable[float] | float, name: str) -> tuple[float, ...]:
     if bad:
         raise HnfUsageError(f"{name} values must be in (0, 1] (normalised frame: the field's cube is [-1, 1]), "
                             f"got {bad[0]!r}")
+    for value in out:
+        check_length(name, value)  # the floor where float32 coordinates stop resolving the samples
     return out
 
 

@@ -15,6 +15,7 @@ import torch
 from hnf_cli.errors import HnfUsageError
 from hnf_cli.fields.field import HybridField
 from hnf_cli.geometry.sdf_samples import SdfPool
+from hnf_cli.methods import check_length
 
 ProgressFn = Callable[[int, float], None]
 
@@ -70,13 +71,8 @@ class TrainConfig:
             value = getattr(self, name)
             if not (value >= 0 and math.isfinite(value)):
                 raise HnfUsageError(f"--{name.replace('_', '-')} must be a number >= 0, got {value}")
-        for name in ("fd_h", "reg_sigma"):
-            value = getattr(self, name)
-            if not (value > 0 and math.isfinite(value)):
-                raise HnfUsageError(f"--{name.replace('_', '-')} must be a positive number, got {value}")
-        if not self.reg_sigma <= 1:
-            raise HnfUsageError(f"--reg-sigma must be at most 1 (normalised frame: the field's cube is [-1, 1]), "
-                                f"got {self.reg_sigma}")
+        for name in ("fd_h", "reg_sigma"):  # lengths in the normalised frame
+            check_length(f"--{name.replace('_', '-')}", getattr(self, name))
         if self.reg_from_step is not None and not 0 <= self.reg_from_step < self.steps:
             raise HnfUsageError(f"--reg-from-step must be in [0, steps) = [0, {self.steps}), "
                                 f"got {self.reg_from_step}")
