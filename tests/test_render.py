@@ -18,6 +18,7 @@ from hnf_cli.fields.field import HybridField
 from hnf_cli.geometry.sdf_samples import shape_pool
 from hnf_cli.geometry.shapes import Sphere
 from hnf_cli.operators import gradient
+from hnf_cli.rendering import mesh_rays
 from hnf_cli.training.train import TrainConfig, train_sdf
 from tests.conftest import assert_one_line_error, run_cli, small_config
 
@@ -244,7 +245,7 @@ def _mesh_sphere(subdivisions: int = 4) -> trimesh.Trimesh:
 
 @pytest.mark.parametrize("backend", ["pcu", "trimesh"])
 def test_mesh_reference_of_a_sphere_matches_the_analytic_one(backend):
-    if backend == "trimesh" and not (R._have_rtree() or R._have_embree_for_trimesh()):
+    if backend == "trimesh" and not (mesh_rays._have_rtree() or mesh_rays._have_embree_for_trimesh()):
         pytest.skip("trimesh's ray casting needs rtree or embreex, neither is installed")
     camera = _camera(48)
     mesh = _mesh_sphere()

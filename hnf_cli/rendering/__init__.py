@@ -45,8 +45,6 @@ from hnf_cli.rendering.figure import Panel, compose_figure, error_image, parse_b
 from hnf_cli.rendering.mesh_rays import (
     MESH_BACKENDS,
     MeshHits,
-    _have_embree_for_trimesh,
-    _have_rtree,
     cast_mesh_rays,
     compared_pixels,
     error_stats,
@@ -69,7 +67,7 @@ from hnf_cli.rendering.tracing import TraceResult, ray_box, sphere_trace
 
 __all__ = [
     "MAX_RESOLUTION", "MESH_BACKENDS", "MIN_RESOLUTION", "SHADES", "UP_AXES", "Camera", "MeshHits", "Panel",
-    "TraceResult", "_have_embree_for_trimesh", "_have_rtree", "cast_mesh_rays", "check_fov", "check_shade",
+    "TraceResult", "cast_mesh_rays", "check_fov", "check_shade",
     "compared_pixels", "compose_figure", "decode_normal_map", "environment", "error_image", "error_stats",
     "field_normals", "fit_distance", "fit_distance_to_points", "fit_view", "headlight", "orbit_camera",
     "parse_background", "parse_resolution", "pixel_angle_errors", "ray_box", "shade", "shade_diffuse",
