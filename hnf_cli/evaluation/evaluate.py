@@ -49,8 +49,8 @@ class MethodSettings:
         """The length parameter that ``method`` uses for ``target``."""
         if target == "curvature":
             return self.curvature_sigma if method == "polyfit" else self.curvature_h
-        return {"polyfit": self.polyfit_sigma, "gad": self.gad_sigma, "fd": self.fd_h, "sfd": self.sfd_h,
-                "sfd256": self.sfd_h}.get(method)
+        base = METHODS[method].base if method in METHODS else method  # sfd256: SFD's step
+        return {"polyfit": self.polyfit_sigma, "gad": self.gad_sigma, "fd": self.fd_h, "sfd": self.sfd_h}.get(base)
 
     def operator_options(self, method: str, target: str = "normals", value: float | None = None) -> OperatorOptions:
         """The options of one ``method`` (a name of :data:`NORMAL_METHODS`) for ``target``, with

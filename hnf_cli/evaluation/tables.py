@@ -18,8 +18,11 @@ from pathlib import Path
 from typing import Any
 
 from hnf_cli.io.atomic import atomic_output
+from hnf_cli.methods import METHODS, NORMAL_METHODS
 
 NORMAL_COLUMNS = ("l2", "ang_deg", "aa1", "aa2")
+TABLE_LABELS = {"sfd256": "SFD_256", "polyfit": "Ours (polyfit)"}
+"""The paper's names where they differ from the methods' labels."""
 
 
 def _rows(report: dict[str, Any]) -> tuple[dict[str, dict], dict[str, dict]]:
@@ -68,8 +71,8 @@ def table1_markdown(reports: list[dict[str, Any]], names: list[str]) -> str:
 
     summary = ["", "Summary over the shapes (mean of the per-shape figures; RRE is the mean per-point RRE):", "",
                "| operator | L2 | Ang (deg) | AA@1 (%) | AA@2 (%) | RRE |", "|---|---|---|---|---|---|"]
-    labels = {"ad": "AD", "fd": "FD", "gad": "GAD", "sfd": "SFD", "sfd256": "SFD_256", "polyfit": "Ours (polyfit)"}
-    for method in ("ad", "fd", "gad", "sfd", "sfd256", "polyfit"):
+    labels = {**{m: METHODS[m].label for m in NORMAL_METHODS}, **TABLE_LABELS}
+    for method in NORMAL_METHODS:
         per_shape = [_rows(r)[0].get(method) for r in reports]
         if not any(per_shape):
             continue

@@ -20,7 +20,7 @@ from hnf_cli.jobs.common import (
     prepare_mesh_job,
     require_positive,
 )
-from hnf_cli.methods import METHODS
+from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS
 
 
 @dataclass
@@ -45,8 +45,8 @@ def _names(methods: str | Sequence[str], allowed: tuple[str, ...]) -> list[str]:
 
 
 def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
-                        methods: str | Sequence[str] = "ad,fd,gad,sfd,sfd256,polyfit",
-                        curvature_methods: str | Sequence[str] = "fd,polyfit",
+                        methods: str | Sequence[str] = NORMAL_METHODS,
+                        curvature_methods: str | Sequence[str] = MESH_CURVATURE_METHODS,
                         sigma: float = METHODS["polyfit"].default, gad_sigma: float = METHODS["gad"].default,
                         h: float = METHODS["fd"].default, sfd_h: float = METHODS["sfd"].default,
                         curvature_sigma: float = METHODS["polyfit"].curvature_default,
@@ -64,7 +64,7 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
     from hnf_cli.evaluation.sweep import SIGMA_GRID
     from hnf_cli.io.atomic import atomic_output
     from hnf_cli.io.outputs import write_json_report
-    from hnf_cli.methods import MESH_CURVATURE_METHODS, NORMAL_METHODS, check_fit_k, check_length
+    from hnf_cli.methods import check_fit_k, check_length
     from hnf_cli.query import OperatorOptions, check_options
 
     checkpoint, mesh = Path(checkpoint), Path(mesh)
@@ -160,7 +160,7 @@ def sweep_sigma(checkpoint: str | Path, mesh: str | Path, *, target: str = "norm
     from hnf_cli.evaluation.sweep import H_GRID, SIGMA_GRID, plot_sweep, telescopic_search
     from hnf_cli.io.atomic import atomic_output
     from hnf_cli.io.outputs import write_json_report
-    from hnf_cli.methods import MESH_CURVATURE_METHODS, SWEPT_NORMAL_METHODS, check_fit_k
+    from hnf_cli.methods import SWEPT_NORMAL_METHODS, check_fit_k
     from hnf_cli.query import OperatorOptions, check_options
 
     checkpoint, mesh = Path(checkpoint), Path(mesh)
