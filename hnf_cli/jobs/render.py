@@ -48,6 +48,28 @@ def method_title(method: str, settings: Any) -> str:
     return f"{entry.label} h={value:.3g}"
 
 
+def _fit_camera(field: Any, ckpt: Any, *, azimuth: float, elevation: float, distance: float | None, up: str,
+                fov: float, width: int, height: int, device: Any) -> tuple[Any, float, np.ndarray, float]:
+    """The orbit camera (mesh frame) that frames the field's surface, its distance (mesh units),
+    the surface's centre and radius; refuses a camera inside the surface."""
+    import torch
+
+    from hnf_cli import rendering as R
+
+    target, radius, samples = R.fit_view(field, ckpt.center, ckpt.scale, device=device)
+    camera = R.orbit_camera(target, 1.0, azimuth, elevation, up=up, fov_deg=fov, width=width, height=height)
+    dist = distance if distance is not None else R.fit_distance_to_points(samples, camera)
+    camera = R.orbit_camera(target, dist, azimuth, elevation, up=up, fov_deg=fov, width=width, height=height)
+    eye_n = (np.asarray(camera.eye) - np.asarray(ckpt.center)) * ckpt.scale
+    if np.all(np.abs(eye_n) < 1):
+        with torch.no_grad():
+            inside = float(field(torch.tensor(eye_n[None], dtype=torch.float32, device=device))) < 0
+        if inside:
+            raise HnfError(f"the camera (distance {dist:.4g} mesh units) is inside the surface; use a larger "
+                           "--distance")
+    return camera, dist, target, radius
+
+
 def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
                  methods: str | Sequence[str] = "ad,fd,polyfit", shade_mode: str = "specular", azimuth: float = 30.0,
                  elevation: float = 20.0, distance: float | None = None, fov: float = 40.0,
@@ -63,7 +85,6 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
     units, default: fit the surface in view); lengths are in the normalised frame. With a
     ``reference`` mesh, a panel of the mesh and a per-pixel angle-error panel per method.
     """
-    import torch
 
     from hnf_cli import rendering as R
     from hnf_cli.evaluation.evaluate import MethodSettings, settings_dict
@@ -116,17 +137,8 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
         warn_if_other_mesh(ckpt, reference, reporter)
 
     # ---- camera
-    target, radius, samples = R.fit_view(field, ckpt.center, ckpt.scale, device=torch_device)
-    camera = R.orbit_camera(target, 1.0, azimuth, elevation, up=up, fov_deg=fov, width=width, height=height)
-    dist = distance if distance is not None else R.fit_distance_to_points(samples, camera)
-    camera = R.orbit_camera(target, dist, azimuth, elevation, up=up, fov_deg=fov, width=width, height=height)
-    eye_n = (np.asarray(camera.eye) - np.asarray(ckpt.center)) * ckpt.scale
-    if np.all(np.abs(eye_n) < 1):
-        with torch.no_grad():
-            inside = float(field(torch.tensor(eye_n[None], dtype=torch.float32, device=torch_device))) < 0
-        if inside:
-            raise HnfError(f"the camera (distance {dist:.4g} mesh units) is inside the surface; use a larger "
-                           "--distance")
+    camera, dist, target, radius = _fit_camera(field, ckpt, azimuth=azimuth, elevation=elevation, distance=distance,
+                                               up=up, fov=fov, width=width, height=height, device=torch_device)
 
     # ---- sphere tracing
     origins, directions = camera.rays()
