@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,46 +22,20 @@ from hnf_cli.errors import HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint
 from hnf_cli.fields.level_set import sample_zero_level_set
 from hnf_cli.io.points import check_in_domain, read_points
+from hnf_cli.methods import MIN_LENGTH, OperatorOptions, check_degree, check_length
 from hnf_cli.operators import CURVATURE_METHODS, CURVATURE_QUANTITIES, GRADIENT_METHODS, curvature, gradient
 from hnf_cli.operators.engine import run_chunked
 from hnf_cli.operators.sampling import check_sampler
 
-Progress = Callable[[int], object]
+__all__ = ["MIN_LENGTH", "OperatorOptions", "check_length", "check_options", "compute_curvature",
+           "compute_normals", "query_points", "to_source_frame"]
 
-MIN_LENGTH = 1e-6
-"""Smallest accepted sigma / h (normalised frame): below it the field's float32 coordinates
-no longer resolve the samples (measured: FD and the fit return zero gradients at 1e-8)."""
+Progress = Callable[[int], object]
 
 # Power of the normalisation scale that converts each quantity to the source frame.
 QUANTITY_SCALE_POWER = {"mean": 1, "gaussian": 2, "laplacian": 1, "principal": 1, "hessian": 1}
 QUANTITY_DATASET = {"mean": "mean_curvature", "gaussian": "gaussian_curvature", "laplacian": "laplacian",
                     "principal": "principal_curvatures", "hessian": "hessian"}
-
-
-@dataclass(frozen=True)
-class OperatorOptions:
-    """How to differentiate: method and its parameters (lengths in the normalised frame)."""
-
-    method: str = "polyfit"
-    """polyfit | ad | fd | gad | sfd (normals); polyfit | fd | ad (curvature)."""
-    sigma: float = 1e-2
-    """Std of the Gaussian samples (polyfit, gad), normalised units."""
-    h: float = 2 / 128
-    """Finite-difference step (fd, sfd), normalised units."""
-    k: int = 256
-    """Samples per query (polyfit, gad)."""
-    sampler: str = "iid"
-    """iid | sobol | shared."""
-    degree: int = 1
-    """Polynomial degree of the normals fit (1 linear, 2 quadratic)."""
-    samples: int = 1
-    """Random directions averaged by sfd (256 gives SFD_256)."""
-    seed: int = 0
-    chunk: int | None = None
-    max_memory_mb: float | None = None
-
-    def to_attrs(self) -> dict[str, Any]:
-        return {k: ("none" if v is None else v) for k, v in asdict(self).items()}
 
 
 def query_points(checkpoint: Checkpoint, *, points_path: str | Path | None, n: int | None, seed: int,
@@ -94,31 +67,13 @@ def check_options(opts: OperatorOptions, *, quantity: str | None = None) -> None
     check_length("--sigma", opts.sigma)
     check_length("--h", opts.h)
     check_sampler(opts.sampler)  # also when the method ignores it: a typo must not pass silently
-    if opts.degree not in (1, 2):
-        raise HnfUsageError(f"--degree must be 1 or 2, got {opts.degree}")
+    check_degree(opts.degree)
     if opts.samples < 1:
         raise HnfUsageError(f"--samples must be positive, got {opts.samples}")
     if opts.chunk is not None and opts.chunk < 1:
         raise HnfUsageError(f"--chunk must be positive, got {opts.chunk}")
     if opts.max_memory_mb is not None and not (opts.max_memory_mb > 0 and math.isfinite(opts.max_memory_mb)):
         raise HnfUsageError(f"--max-memory must be a positive number of MB, got {opts.max_memory_mb}")
-
-
-def check_length(name: str, value: float, upper: float = 1.0) -> float:
-    """A sigma or h in the normalised frame: finite, in [MIN_LENGTH, upper] (usage error otherwise).
-
-    ``upper`` is 1 (the domain's half-width) for `normals` and `curvature`; `evaluate` allows
-    the largest value `sweep-sigma` can choose, so a sweep's result always feeds it.
-    """
-    if not (value > 0 and math.isfinite(value)):
-        raise HnfUsageError(f"{name} must be a positive number, got {value}")
-    if value > upper:
-        raise HnfUsageError(f"{name} {value} is wider than {upper:g} (the field's domain is [-1, 1]); it is a "
-                            "length in the normalised frame (try 1e-3 to 3e-2)")
-    if value < MIN_LENGTH:
-        raise HnfUsageError(f"{name} {value} is below {MIN_LENGTH:g}, where the field's float32 coordinates no "
-                            "longer resolve the samples; use at least 1e-5 (typically 1e-3 to 3e-2)")
-    return value
 
 
 def field_values(field: torch.nn.Module, points: torch.Tensor, chunk: int = 2**16) -> torch.Tensor:
@@ -131,9 +86,7 @@ def compute_normals(field: torch.nn.Module, points: torch.Tensor, opts: Operator
                     progress: Progress | None = None) -> dict[str, torch.Tensor]:
     """Gradient (N, m), unit normals and field values at ``points`` (normalised frame)."""
     check_options(opts)
-    grad = gradient(field, points, opts.method, sigma=opts.sigma, h=opts.h, k=opts.k, sampler=opts.sampler,
-                    seed=opts.seed, degree=opts.degree, samples=opts.samples, chunk=opts.chunk,
-                    max_memory_mb=opts.max_memory_mb, progress=progress)
+    grad = gradient(field, points, **opts.gradient_options(), progress=progress)
     return {"gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
             "sdf": field_values(field, points)}
 
@@ -142,9 +95,7 @@ def compute_curvature(field: torch.nn.Module, points: torch.Tensor, quantity: st
                       progress: Progress | None = None) -> dict[str, torch.Tensor]:
     """A curvature quantity, the gradient of the same fit, normals and field values."""
     check_options(opts, quantity=quantity)
-    values, grad = curvature(field, points, quantity, opts.method, sigma=opts.sigma, h=opts.h, k=opts.k,
-                             sampler=opts.sampler, seed=opts.seed, chunk=opts.chunk,
-                             max_memory_mb=opts.max_memory_mb, progress=progress)
+    values, grad = curvature(field, points, quantity, **opts.curvature_options(), progress=progress)
     return {quantity: values, "gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
             "sdf": field_values(field, points)}
 

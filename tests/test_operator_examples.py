@@ -16,7 +16,7 @@ import hnf_cli.operators as ops
 
 # exported but not operators: the chunking engine, a validator, a result type, constants
 NOT_OPERATORS = {"check_points", "chunk_size", "run_chunked", "Derivatives",
-                 "CURVATURE_METHODS", "CURVATURE_QUANTITIES", "GRADIENT_METHODS", "SAMPLERS"}
+                 "CURVATURE_METHODS", "CURVATURE_QUANTITIES", "GRADIENT_METHODS", "METHODS", "SAMPLERS"}
 # imported by hnf_cli.operators for the dispatchers but missing from its __all__
 ALSO_PUBLIC = {"stochastic_finite_difference_gradient"}
 OPERATORS = sorted((set(ops.__all__) - NOT_OPERATORS) | ALSO_PUBLIC)

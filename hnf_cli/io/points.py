@@ -31,7 +31,7 @@ from typing import TextIO
 
 import numpy as np
 
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
 from hnf_cli.io.limits import check_allocation, memory_budget_bytes
 
 __all__ = [
@@ -82,7 +82,7 @@ def read_points(path: str | Path, *, dim: int = 3) -> np.ndarray:
     path = Path(path)
     suffix = path.suffix.lower()
     if not path.exists():
-        raise HnfError(f"points file {path} does not exist; check the path")
+        raise HnfFileNotFoundError(f"points file {path} does not exist; check the path")
     if path.is_dir():
         raise HnfError(f"points path {path} is a folder; pass a points file")
     if suffix not in SUPPORTED_EXTENSIONS:
