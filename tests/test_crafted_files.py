@@ -232,3 +232,19 @@ def test_torch_save_writes_stored_members():
     torch.save({"x": torch.zeros(1000)}, buffer)
     with zipfile.ZipFile(buffer) as archive:
         assert {m.compress_type for m in archive.infolist()} == {zipfile.ZIP_STORED}
+
+
+def test_training_a_field_over_the_budget_is_refused(tmp_path, capsys):
+    from tests.conftest import assert_one_line_error, run_cli
+
+    code, _, err = run_cli(["train", "--shape", "sphere", "--log2-table-size", "30", "-o", str(tmp_path / "x.ckpt")],
+                           capsys)
+    assert_one_line_error(code, err, 2, "over the budget", "--log2-table-size")
+    assert not (tmp_path / "x.ckpt").exists()
+
+
+def test_max_memory_bounds_the_checkpoint_too(tiny, tmp_path):
+    # the tiny field needs well under 1 MB; a 0.01 MB budget refuses it, a 64 MB one does not
+    result = run_limited(["normals", str(tiny.checkpoint), "--n", "16", "--max-memory", "0.01", "-o",
+                          str(tmp_path / "o.h5")], tmp_path)
+    assert_refused(result, "over the budget")

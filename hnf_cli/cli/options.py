@@ -31,7 +31,8 @@ NOpt = Annotated[int, typer.Option("--n", help="Without --points: this many poin
 ChunkOpt = Annotated[Optional[int], typer.Option("--chunk", help="Query points per chunk (default: from "
                                                  "--max-memory).")]
 MemOpt = Annotated[Optional[float], typer.Option("--max-memory", help="Memory budget per chunk in MB "
-                                                 "(default 512).")]
+                                                 "(default 512); also caps what the checkpoint may make hnf "
+                                                 "allocate (default: half the RAM, at most 16 GiB).")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its periodic "
                                           "state OUTPUT.resume (same options and seed: same result).")]
 SaveEveryOpt = Annotated[int, typer.Option("--save-every", help="Steps between resume states (0: none).")]

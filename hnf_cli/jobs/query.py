@@ -96,7 +96,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         check_output_path(out, force)
         check_output_path(report_path, force)
     torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, torch_device)
+    ckpt = load_checkpoint(checkpoint, torch_device, max_memory_mb=opts.max_memory_mb)
     ckpt.field = maybe_compiled(ckpt.field, compile_field)
     started = time.perf_counter()
     pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hnf_cli.errors import HnfUsageError
 from hnf_cli.jobs.common import (
     SILENT,
     Reporter,
@@ -60,6 +61,7 @@ def train_field(mesh: str | Path | None = None, output: str | Path = "field.ckpt
                          reg_lambda=reg_lambda, reg_sigma=reg_sigma).validated()
     overrides = {} if log2_table_size is None else {"log2_table_size": log2_table_size}
     field_config = FieldConfig.preset(arch, dim=dim, **overrides)
+    _check_training_memory(field_config)
     torch_device = resolve_device(device)
     state = resume_state_path(output, resume, save_every, reporter)
     started = time.perf_counter()
@@ -90,3 +92,18 @@ def train_field(mesh: str | Path | None = None, output: str | Path = "field.ckpt
               or source.source.get("shape"), **{k: v for k, v in summary.items() if k != "config"},
               "total_seconds": time.perf_counter() - started}
     return TrainReport(output=output, sha256=sha, checkpoint=checkpoint, report=report)
+
+
+def _check_training_memory(config: Any) -> None:
+    """Refuse a field (a FieldConfig) whose training state would not fit the memory budget (usage error).
+
+    Training holds the weights, their gradients and Adam's two moments: 4x the field.
+    """
+    from hnf_cli.fields.field import field_memory_bytes
+    from hnf_cli.io.limits import memory_budget_bytes
+
+    need, budget = 4 * field_memory_bytes(config), memory_budget_bytes()
+    if need > budget:
+        raise HnfUsageError(f"training a {config.arch} field with these settings needs about {need / 2**30:.1f} GiB "
+                            f"(weights, gradients, Adam state), over the budget of {budget / 2**30:.1f} GiB; use a "
+                            "smaller --log2-table-size (or raise HNF_MAX_MEMORY_MB)")
