@@ -66,6 +66,10 @@ class CompiledField(nn.Module):
             return self.field(points)
         if self._compiled is None:
             self._compiled = torch.compile(self.field, dynamic=True)
+        if points._is_view():
+            # dynamo guards on a view's base size: a chunk sliced from a larger tensor after a
+            # whole tensor (or the reverse) recompiled the graph, doubling the one-off cost
+            points = points.clone()
         try:
             return self._compiled(points)
         except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, same results
