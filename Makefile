@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 RUNS   ?= runs
 MESHES ?= ../shared/meshes
 
-.PHONY: help setup demo test lint docs bench bench-fields bench-operators render table1 table2 image-gradients collisions advection clean
+.PHONY: help setup demo test lint docs bench bench-fields bench-operators render mesh table1 table2 image-gradients collisions advection clean
 
 # `make` alone lists the targets (below) instead of installing anything
 .DEFAULT_GOAL := help
@@ -141,6 +141,14 @@ RENDER_OUT ?= $(RUNS)/render-bunny.png
 render: $(if $(wildcard $(RUNS)/bunny.ckpt),,$(RUNS)/bunny.ckpt)
 	HNF="$(HNF)" PYTHON=$(BIN)/python REPORT=$(RUNS)/render-bunny-$(RENDER_RES).json bash examples/render_bunny.sh \
 	  $(RUNS)/bunny.ckpt $(MESHES)/bunny.obj $(RENDER_OUT) $(RENDER_RES)
+
+## mesh: hnf mesh of the bunny field at 256^3 with polyfit vertex normals, checked against the mesh,
+##   and the picture of it with its polyfit normals beside its own normals (docs/mesh-bunny.png)
+MESH_OUT ?= docs/mesh-bunny.png
+mesh: $(if $(wildcard $(RUNS)/bunny.ckpt),,$(RUNS)/bunny.ckpt)
+	@mkdir -p $(RUNS)/mesh
+	$(HNF) mesh $(RUNS)/bunny.ckpt -o $(RUNS)/mesh/bunny.ply --mesh $(MESHES)/bunny.obj --force
+	$(BIN)/python examples/mesh_picture.py $(RUNS)/mesh/bunny.ply $(MESH_OUT)
 
 ## table1: the paper's Table 1 on every mesh in $(MESHES) (trains what is missing)
 ##   make table1 MESHES=../shared/meshes ARCH=ngp        light settings (about an hour on 2 CPU cores)

@@ -13,35 +13,24 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from hnf_cli.errors import HnfError
 from hnf_cli.geometry.mesh import sample_surface
 
 DEFAULT_RESOLUTION = 256
 DEFAULT_FSCORE_TAU = 0.005  # normalised units (the shape's longest half-extent is 0.9)
 
 
-@torch.no_grad()
-def field_grid(field: Callable[[torch.Tensor], torch.Tensor], resolution: int, device: torch.device | str = "cpu",
-               chunk: int = 2**17) -> np.ndarray:
-    """Field values on a ``resolution``^3 grid spanning [-1, 1]^3, indexed [x, y, z]."""
-    axis = torch.linspace(-1, 1, resolution)
-    values = np.empty(resolution**3, dtype=np.float32)
-    grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=-1).reshape(-1, 3)
-    for start in range(0, len(grid), chunk):
-        values[start:start + chunk] = field(grid[start:start + chunk].to(device)).float().cpu().numpy()
-    return values.reshape(resolution, resolution, resolution)
-
-
 def marching_cubes_mesh(field: Callable[[torch.Tensor], torch.Tensor], resolution: int = DEFAULT_RESOLUTION,
                         device: torch.device | str = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """Zero level set of ``field`` as a triangle mesh (vertices in the normalised frame)."""
-    from skimage.measure import marching_cubes
+    """Zero level set of ``field`` as a triangle mesh (vertices in the normalised frame).
 
-    volume = field_grid(field, resolution, device)
-    if not (volume.min() < 0 < volume.max()):
-        raise HnfError("the field has no zero crossing in [-1, 1]^3; cannot extract a surface")
-    verts, faces, _, _ = marching_cubes(volume, level=0.0, spacing=(2 / (resolution - 1),) * 3)
-    return verts - 1.0, faces.astype(np.int64)
+    The block-wise extraction of ``hnf mesh`` (:func:`hnf_cli.geometry.extraction.extract_surface`:
+    bounded memory at any resolution, blocks far from the surface skipped), without snapping,
+    so that the metrics judge the field's own marching-cubes surface as before.
+    """
+    from hnf_cli.geometry.extraction import extract_surface
+
+    vertices, faces, _ = extract_surface(field, resolution, device=device)
+    return vertices, faces
 
 
 def chamfer_fscore(vertices_a: np.ndarray, faces_a: np.ndarray, vertices_b: np.ndarray, faces_b: np.ndarray, *,

@@ -8,6 +8,7 @@ the work, writes its files and returns a report object (a dataclass).
 - :func:`evaluate_checkpoint` (``hnf evaluate``) -> :class:`~hnf_cli.jobs.evaluate.EvaluationReport`
 - :func:`sweep_sigma` (``hnf sweep-sigma``) -> :class:`~hnf_cli.jobs.evaluate.SweepReport`
 - :func:`render_field` (``hnf render``) -> :class:`~hnf_cli.jobs.render.RenderReport`
+- :func:`mesh_checkpoint` (``hnf mesh``) -> :class:`~hnf_cli.jobs.mesh.MeshReport`
 
 Errors are :class:`~hnf_cli.errors.HnfError` subclasses (:class:`ValueError` for bad
 arguments, :class:`FileNotFoundError` for missing inputs). Progress goes to a
@@ -25,6 +26,7 @@ _WHERE = {
     "evaluate_checkpoint": "evaluate", "EvaluationReport": "evaluate", "sweep_sigma": "evaluate",
     "SweepReport": "evaluate",
     "render_field": "render", "RenderReport": "render",
+    "mesh_checkpoint": "mesh", "MeshReport": "mesh", "MeshOptions": "mesh",
     "Reporter": "common",
 }
 

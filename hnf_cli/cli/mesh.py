@@ -1,0 +1,74 @@
+"""``hnf mesh``: a field's surface as a mesh with accurate per-vertex normals and curvature (work:
+:func:`hnf_cli.jobs.mesh.mesh_checkpoint`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from hnf_cli.cli.options import (
+    ChunkOpt,
+    DeviceOpt,
+    ForceOpt,
+    HOpt,
+    JsonOpt,
+    KOpt,
+    MemOpt,
+    QuietOpt,
+    SamplerOpt,
+    SeedOpt,
+    SigmaOpt,
+)
+from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
+from hnf_cli.methods import METHODS
+
+
+@handle_errors
+def mesh(
+    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint written by `hnf train`.")],
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="Mesh file: .ply (binary; normals, "
+                                                   "curvature as properties and as `quality`, colours), .obj "
+                                                   "(vn), .off or .glb. Default CKPT-mesh.ply.")] = None,
+    resolution: Annotated[int, typer.Option("--resolution", help="Marching-cubes samples per axis over the "
+                                            "field's cube (at least 16).")] = 256,
+    normals: Annotated[str, typer.Option("--normals", help="Per-vertex normals: polyfit, ad, fd, gad, sfd, or "
+                                         "mesh (the mesh's own area-weighted normals).")] = "polyfit",
+    curvature: Annotated[str, typer.Option("--curvature", help="Per-vertex curvature: none, mean, gaussian or "
+                                           "principal (k1, k2).")] = "none",
+    snap: Annotated[bool, typer.Option("--snap/--no-snap", help="Move the vertices onto the zero level set "
+                                       "by Newton steps before computing normals.")] = True,
+    color: Annotated[bool, typer.Option("--color/--no-color", help="Colour the vertices by curvature.")] = True,
+    reference: Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh: Chamfer distance, F-score "
+                                                      "and per-vertex normal errors in the report.")] = None,
+    sigma: SigmaOpt = METHODS["polyfit"].default,
+    h: HOpt = METHODS["fd"].default,
+    k: KOpt = 128,
+    sampler: SamplerOpt = "sobol",
+    chunk: ChunkOpt = None,
+    max_memory: MemOpt = None,
+    seed: SeedOpt = 0,
+    device: DeviceOpt = "cpu",
+    compile_field: Annotated[Optional[bool], typer.Option("--compile/--no-compile", help="Evaluate the field "
+                                                          "through torch.compile. Default: when the job makes "
+                                                          "over 10^7 field evaluations (256^3 with the default "
+                                                          "fit: yes).")] = None,
+    force: ForceOpt = False,
+    as_json: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Extract the field's surface (block-wise marching cubes) with operator normals per vertex.
+
+    Example: `hnf mesh bunny.ckpt -o bunny.ply --curvature mean` (open it in MeshLab).
+    """
+    from hnf_cli.jobs.mesh import MeshOptions, mesh_checkpoint
+    from hnf_cli.methods import OperatorOptions
+
+    operator = OperatorOptions(method="polyfit", sigma=sigma, h=h, k=k, sampler=sampler, seed=seed, chunk=chunk,
+                               max_memory_mb=max_memory)
+    options = MeshOptions(resolution=resolution, normals=normals, curvature=curvature, snap=snap, color=color,
+                          operator=operator)
+    result = mesh_checkpoint(checkpoint, output, options=options, reference=reference, device=device,
+                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
+    emit_report(result.report, as_json=as_json, title="hnf mesh")

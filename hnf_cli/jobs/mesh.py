@@ -1,0 +1,258 @@
+"""The ``hnf mesh`` job: a field's surface as a mesh file with accurate per-vertex normals and
+curvature, and a JSON report beside it.
+
+Steps: block-wise marching cubes of the zero level set
+(:func:`hnf_cli.geometry.extraction.extract_surface`), Newton snapping of the vertices onto
+the level set, per-vertex normals from an operator (polyfit by default; ``mesh`` keeps the
+mesh's own area-weighted normals, what other exporters write), an optional curvature per
+vertex (also written as ``quality``, the scalar MeshLab shows, plus a colour map) and, with a
+reference mesh, Chamfer distance, F-score and per-vertex normal errors against it.
+
+Frames: the work is done in the field's normalised frame; vertices, curvatures and distances
+are written in the checkpoint's source (mesh) frame and units, like every hnf output. sigma
+and h are normalised-frame lengths, as for ``hnf normals``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hnf_cli.errors import HnfUsageError
+from hnf_cli.jobs.common import SILENT, Reporter, check_reference_mesh, check_seed, maybe_compiled, resolve_device
+from hnf_cli.methods import CURVATURE_METHODS, GRADIENT_METHODS, OperatorOptions
+
+MESH_NORMALS: tuple[str, ...] = (*sorted(GRADIENT_METHODS), "mesh")
+"""``--normals`` choices: an operator, or ``mesh`` for the mesh's own area-weighted normals."""
+MESH_CURVATURES: tuple[str, ...] = ("none", "mean", "gaussian", "principal")
+MESH_SAMPLER, MESH_K = "sobol", 128
+"""The fit's samples per vertex. Chosen on the demo torus field (exact normals, 8192 surface
+points, seed 3; not the bunny the docs report): iid k = 256 0.370 deg in 7.4 s, Sobol
+k = 128 0.327 deg in 4.3 s, Sobol k = 64 0.411 deg, shared k = 64 0.376 deg in 2.9 s."""
+COMPILE_BREAK_EVEN = 10**7
+"""Field evaluations above which ``--compile`` pays for its one-off compilation (docs/commands.md)."""
+
+
+def expected_evaluations(options: MeshOptions) -> int:
+    """Field evaluations a mesh job will make, roughly: marching cubes near the surface (about
+    15 % of the grid for a shape filling the cube) and the operator at about 3 R^2 vertices."""
+    r = options.resolution
+    per_vertex = {"polyfit": options.operator.k, "gad": 0, "ad": 0, "mesh": 0, "fd": 6,
+                  "sfd": 2 * options.operator.samples}[options.normals]
+    if options.curvature != "none":
+        per_vertex += options.operator.k if options.curvature_method == "polyfit" else 0
+    return int(0.15 * r**3 + 3 * r**2 * per_vertex)
+
+
+@dataclass(frozen=True)
+class MeshOptions:
+    """What :func:`mesh_checkpoint` extracts and computes (lengths in the normalised frame)."""
+
+    resolution: int = 256
+    """Grid samples per axis over the field's cube [-1, 1]^3."""
+    normals: str = "polyfit"
+    """Per-vertex normals: one of :data:`MESH_NORMALS`."""
+    curvature: str = "none"
+    """none | mean | gaussian | principal."""
+    snap: bool = True
+    """Move the vertices onto the zero level set (Newton steps) before computing normals."""
+    snap_steps: int = 3
+    color: bool = True
+    """Colour the vertices by curvature (when one is computed)."""
+    block: int = 8  # geometry.extraction.DEFAULT_BLOCK (not imported: this module stays torch-free)
+    """Cells per marching-cubes block and axis: memory is about (block + 1)^3 values at a time."""
+    operator: OperatorOptions = field(default_factory=lambda: OperatorOptions(k=MESH_K, sampler=MESH_SAMPLER))
+    """sigma, h, k, sampler, seed, chunk, max_memory_mb of the normals / curvature operator."""
+
+    @property
+    def curvature_method(self) -> str:
+        """The operator of the curvature: the normals' method where it has one, else polyfit."""
+        return self.normals if self.normals in CURVATURE_METHODS else "polyfit"
+
+
+@dataclass
+class MeshReport:
+    """What :func:`mesh_checkpoint` wrote: the mesh in the source frame and the report."""
+
+    output: Path
+    report_path: Path
+    vertices: np.ndarray
+    """(V, 3) float64, source frame."""
+    faces: np.ndarray
+    """(F, 3) int64, counter-clockwise seen from outside."""
+    normals: np.ndarray
+    """(V, 3) unit normals."""
+    scalars: dict[str, np.ndarray]
+    """Per-vertex values written as properties (curvatures, ``quality``), source-frame units."""
+    report: dict[str, Any]
+
+
+def check_mesh_options(options: MeshOptions, budget_bytes: int | None = None) -> MeshOptions:
+    """Refuse bad values before any work (usage errors, exit 2)."""
+    from hnf_cli.geometry.extraction import check_resolution
+    from hnf_cli.query import check_options
+
+    check_resolution(options.resolution, budget_bytes)
+    if options.normals not in MESH_NORMALS:
+        raise HnfUsageError(f"unknown normals method {options.normals!r}; choose one of {', '.join(MESH_NORMALS)}")
+    if options.curvature not in MESH_CURVATURES:
+        raise HnfUsageError(f"unknown curvature {options.curvature!r}; choose one of {', '.join(MESH_CURVATURES)}")
+    if not 0 <= options.snap_steps <= 20:
+        raise HnfUsageError(f"--snap-steps must be in 0..20, got {options.snap_steps}")
+    if options.block < 2:
+        raise HnfUsageError(f"--block must be at least 2, got {options.block}")
+    method = options.normals if options.normals != "mesh" else "polyfit"
+    check_options(replace(options.operator, method=method))
+    check_seed(options.operator.seed)
+    return options
+
+
+def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
+                    options: MeshOptions = MeshOptions(), reference: str | Path | None = None,
+                    device: str = "cpu", compile_field: bool | None = None, force: bool = False,
+                    reporter: Reporter = SILENT) -> MeshReport:
+    """Extract a checkpoint's surface with per-vertex normals (and curvature) into a mesh file.
+
+    ``output`` ends in .ply, .obj, .off or .glb (default ``CKPT-mesh.ply``); the report goes
+    to ``OUTPUT.report.json``. Nothing is written when anything fails. ``compile_field``
+    None (the default) compiles the field when :func:`expected_evaluations` exceeds
+    :data:`COMPILE_BREAK_EVEN` (256^3 with the default fit: yes; 128^3: no).
+
+    Examples
+    --------
+    >>> result = mesh_checkpoint("torus.ckpt", "torus.ply", options=MeshOptions(resolution=64))  # doctest: +SKIP
+    >>> result.report["watertight"], result.report["euler_characteristic"]  # doctest: +SKIP
+    (True, 0)
+    """
+    import trimesh
+
+    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.geometry.extraction import area_weighted_vertex_normals, extract_surface, snap_to_surface
+    from hnf_cli.io.atomic import check_output_path
+    from hnf_cli.io.limits import memory_budget_bytes
+    from hnf_cli.io.mesh_files import check_mesh_output, write_mesh
+    from hnf_cli.io.outputs import write_json_report
+
+    checkpoint = Path(checkpoint)
+    output = Path(output if output is not None else f"{checkpoint.stem}-mesh.ply")
+    check_mesh_output(output)
+    check_mesh_options(options, memory_budget_bytes(options.operator.max_memory_mb))
+    if reference is not None:
+        check_reference_mesh(Path(reference))
+    report_path = output.with_suffix(".report.json")
+    check_output_path(output, force)
+    check_output_path(report_path, force)
+    torch_device = resolve_device(device)
+    ckpt = load_checkpoint(checkpoint, torch_device, max_memory_mb=options.operator.max_memory_mb)
+    if ckpt.config.dim != 3:
+        raise HnfUsageError(f"hnf mesh needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
+    plain_field = ckpt.field
+    auto = compile_field is None
+    compile_field = expected_evaluations(options) > COMPILE_BREAK_EVEN if auto else compile_field
+    ckpt.field = maybe_compiled(ckpt.field, compile_field)
+    seconds: dict[str, float] = {}
+    started = time.perf_counter()
+    with reporter.bar("marching cubes (blocks near the surface)", 1) as update:
+        vertices, faces, stats = extract_surface(ckpt.field, options.resolution, block=options.block,
+                                                 device=torch_device,
+                                                 progress=lambda done, total: update(done, total=total))
+    seconds["extract"] = time.perf_counter() - started
+    snap: dict[str, Any] = {"enabled": options.snap and options.snap_steps > 0}
+    if snap["enabled"]:
+        t0 = time.perf_counter()
+        with reporter.status("snapping the vertices onto the zero level set"):
+            vertices, residuals = snap_to_surface(plain_field, vertices, steps=options.snap_steps,
+                                                  max_step=2.0 / (options.resolution - 1), device=torch_device)
+        snap.update(steps=options.snap_steps, **residuals)
+        seconds["snap"] = time.perf_counter() - t0
+    mesh_normals = area_weighted_vertex_normals(vertices, faces)
+    normals, scalars = mesh_normals, {}
+    if options.normals != "mesh" or options.curvature != "none":
+        normals, scalars, timing = _vertex_derivatives(ckpt, vertices, options, torch_device, reporter)
+        normals = mesh_normals if options.normals == "mesh" else normals
+        seconds.update(timing)
+    colors = None
+    if "quality" in scalars and options.color:
+        from hnf_cli.io.encode import colormap
+
+        colors = colormap(scalars["quality"])
+    source_vertices = vertices / ckpt.scale + np.asarray(ckpt.center)
+    surface = trimesh.Trimesh(source_vertices, faces, process=False)
+    report: dict[str, Any] = {
+        "command": "mesh", "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "output": str(output),
+        "vertices": int(len(vertices)), "faces": int(len(faces)), "watertight": bool(surface.is_watertight),
+        "euler_characteristic": int(surface.euler_number), "resolution": options.resolution,
+        "extraction": asdict(stats), "snap": snap, "normals": options.normals, "curvature": options.curvature,
+        "settings": {**options.operator.to_attrs(), "method": options.normals,
+                     **({"curvature_method": options.curvature_method} if options.curvature != "none" else {})},
+        "device": str(torch_device), "frame": "source (mesh) frame; sigma and h in the normalised frame",
+        "compiled": bool(compile_field) and getattr(ckpt.field, "fallback_reason", None) is None,
+        "compile_choice": "auto" if auto else "given",
+    }
+    if reference is not None:
+        t0 = time.perf_counter()
+        with reporter.status("comparing with the reference mesh"):
+            report["reference"] = compare_with_reference(ckpt, vertices, faces, normals, mesh_normals, reference)
+        seconds["reference"] = time.perf_counter() - t0
+    report["seconds"] = {**seconds, "total": time.perf_counter() - started}
+    write_mesh(output, source_vertices, faces, normals=normals, scalars=scalars, colors=colors, force=force)
+    write_json_report(report_path, report, force=force)
+    report["report"] = str(report_path)
+    return MeshReport(output, report_path, source_vertices, faces, normals, scalars, report)
+
+
+def _vertex_derivatives(ckpt: Any, vertices: np.ndarray, options: MeshOptions, device: Any,
+                        reporter: Reporter) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
+    """Operator normals and the curvature at the vertices (normalised frame in, source units out)."""
+    import torch
+
+    from hnf_cli.query import QUANTITY_SCALE_POWER, compute_curvature, compute_normals
+
+    points = torch.from_numpy(vertices).float().to(device)
+    timing: dict[str, float] = {}
+    normals = np.zeros_like(vertices)
+    if options.normals != "mesh":
+        t0 = time.perf_counter()
+        with reporter.bar(f"{options.normals} normals", len(points)) as update:
+            out = compute_normals(ckpt.field, points, replace(options.operator, method=options.normals),
+                                  progress=update)
+        normals = out["normals"].detach().double().cpu().numpy()
+        timing["normals"] = time.perf_counter() - t0
+    scalars: dict[str, np.ndarray] = {}
+    if options.curvature != "none":
+        t0 = time.perf_counter()
+        with reporter.bar(f"{options.curvature} curvature", len(points)) as update:
+            out = compute_curvature(ckpt.field, points, options.curvature,
+                                    replace(options.operator, method=options.curvature_method), progress=update)
+        value = out[options.curvature].detach().double().cpu().numpy()
+        value = value * ckpt.scale ** QUANTITY_SCALE_POWER[options.curvature]
+        if options.curvature == "principal":
+            scalars["k1"], scalars["k2"] = value[:, 0], value[:, 1]
+            scalars["quality"] = 0.5 * (value[:, 0] + value[:, 1])  # their mean: the mean curvature
+        else:
+            scalars[f"{options.curvature}_curvature"] = value
+            scalars["quality"] = value
+        timing["curvature"] = time.perf_counter() - t0
+    return normals, scalars, timing
+
+
+def compare_with_reference(ckpt: Any, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+                           mesh_normals: np.ndarray, reference: str | Path) -> dict[str, Any]:
+    """Chamfer distance and F-score (normalised frame, as ``hnf evaluate``) and per-vertex normal
+    errors of ``normals`` and of the mesh's own ``mesh_normals`` against the reference's
+    area-weighted normals interpolated at each vertex's closest point on it."""
+    from hnf_cli.evaluation.ground_truth import ground_truth_at_points, load_mesh_arrays
+    from hnf_cli.evaluation.metrics import normal_metrics
+    from hnf_cli.evaluation.surface import chamfer_fscore
+
+    ref_vertices, ref_faces = load_mesh_arrays(reference)
+    ref_normalized = (ref_vertices - np.asarray(ckpt.center)) * ckpt.scale
+    surface = chamfer_fscore(vertices, faces, ref_normalized, ref_faces)
+    truth = ground_truth_at_points(ref_normalized, ref_faces, vertices)
+    return {"mesh": str(reference), **surface, "normal_error": normal_metrics(normals, truth["normals"]),
+            "mesh_normal_error": normal_metrics(mesh_normals, truth["normals"]),
+            "distance_to_reference_mean": float(np.mean(truth["distance"]) / ckpt.scale)}
