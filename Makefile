@@ -70,6 +70,7 @@ BENCH_MEMORY_OPTS   := --quick
 BENCH_E2E_OPTS      := --quick --checkpoint $(BENCH_CKPT) --workdir $(RUNS)/bench-e2e-quick
 BENCH_E2E_DEP       := $(BENCH_CKPT_DEP)
 BENCH_COMPILE_OPTS  := --quick --n 4096 --points 4096 --repeats 3 --workdir $(RUNS)/bench-compile-quick
+BENCH_MESH_OPTS     := --quick --resolution 64 --large 0 --workdir $(RUNS)/bench-mesh-quick
 BENCH_SUMMARY_OPTS  := --quick
 else
 BENCH_RESULTS       := benchmarks/results
@@ -81,12 +82,13 @@ BENCH_MEMORY_OPTS   :=
 BENCH_E2E_OPTS      := --workdir $(RUNS)/bench-e2e
 BENCH_E2E_DEP       :=
 BENCH_COMPILE_OPTS  := --workdir $(RUNS)/bench-compile
+BENCH_MESH_OPTS     := --workdir $(RUNS)/bench-mesh
 BENCH_SUMMARY_OPTS  :=
 endif
 
-.PHONY: bench-samples bench-memory bench-end-to-end bench-compile bench-summary
+.PHONY: bench-samples bench-memory bench-end-to-end bench-compile bench-mesh bench-summary
 
-bench: bench-fields bench-operators bench-samples bench-memory bench-end-to-end bench-compile
+bench: bench-fields bench-operators bench-samples bench-memory bench-end-to-end bench-compile bench-mesh
 	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)
 
 ## bench-fields: part of make bench: field evaluation, training and fine-tuning steps vs the reference field
@@ -121,6 +123,12 @@ bench-end-to-end: $(BENCH_E2E_DEP)
 bench-compile: $(BENCH_CKPT_DEP)
 	@mkdir -p $(BENCH_RESULTS)
 	$(BIN)/python benchmarks/bench_compile.py --checkpoint $(BENCH_CKPT) --out $(BENCH_RESULTS)/compile $(BENCH_COMPILE_OPTS)
+
+## bench-mesh: part of make bench: hnf mesh on the bunny (vertex-normal error vs the mesh's own
+## normals and FD's at 256^3, wall time, peak RSS at 512^3)
+bench-mesh: $(BENCH_CKPT_DEP)
+	@mkdir -p $(BENCH_RESULTS)
+	$(BIN)/python benchmarks/bench_mesh.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) --out $(BENCH_RESULTS)/mesh $(BENCH_MESH_OPTS)
 
 ## bench-summary: reassemble benchmarks/results/bench.md from the parts already run
 bench-summary:

@@ -30,6 +30,7 @@ INPUTS = {
     "memory": ("memory.json", "bench_memory.py (make bench-memory)"),
     "end_to_end": ("end_to_end.json", "bench_end_to_end.py (make bench-end-to-end)"),
     "compile": ("compile.json", "bench_compile.py (make bench-compile)"),
+    "mesh": ("mesh.json", "bench_mesh.py (make bench-mesh)"),
 }
 DETAILS = (("Fields: evaluation, training step, fine-tuning step", "fields"),
            ("Operators: fit overhead, hnf vs the authors' set-up, memory at k = 256", "operator_speed"),
@@ -37,6 +38,7 @@ DETAILS = (("Fields: evaluation, training step, fine-tuning step", "fields"),
            ("Memory at 2^14 and 2^22 queries", "memory"),
            ("End to end", "end_to_end"),
            ("`--compile` by thread setting", "compile"),
+           ("`hnf mesh`", "mesh"),
            ("Operator accuracy", "operator_accuracy"))
 NOT_RUN = "not run"
 GPU_NOTE = ("no GPU is lent to this task: nothing in this report ran with `--device cuda`, and no GPU "
@@ -198,6 +200,9 @@ def target_rows(inp: dict[str, dict | None], gpu_note: str = GPU_NOTE, results: 
     # ---- --compile at the user's default thread setting (a guard: summary.py exits 1 when missed)
     rows += compile_rows(inp.get("compile"))
 
+    # ---- hnf mesh
+    rows += mesh_rows(inp.get("mesh"))
+
     # ---- GPU
     rows.append(_row("GPU: everything runs with `--device cuda`, measured by one short script where a GPU is lent",
                      NOT_RUN, NOT_RUN, "-", gpu_note))
@@ -233,6 +238,35 @@ def compile_rows(data: dict | None) -> list[dict]:
              _yes(fwd["compiled_ms"] < fwd1["compiled_ms"]), "compile.json",
              "on a shared 2-core machine a second job takes the second core; " + load),
     ]
+
+
+def mesh_rows(data: dict | None) -> list[dict]:
+    """Rows of bench_mesh.py: the targets of the `hnf mesh` issue."""
+    targets = ("`hnf mesh` bunny 256^3: polyfit vertex normals <= 0.5x the error of the mesh's own normals, and "
+               "below FD's",
+               "`hnf mesh` bunny 256^3, defaults: wall time <= 60 s",
+               "`hnf mesh` bunny 512^3: peak RSS <= 2 GB")
+    if data is None:
+        return [_row(t, NOT_RUN, NOT_RUN, "mesh.json") for t in targets]
+    runs, meta, smoke = data["runs"], data["meta"], _smoke(data)
+    r, big = meta["resolution"], meta.get("large")
+    poly, fd = runs[f"polyfit {r}^3"], runs[f"fd {r}^3"]
+    err = poly["report"]["reference"]["normal_error"]["ang_deg"]
+    own = poly["report"]["reference"]["mesh_normal_error"]["ang_deg"]
+    fd_err = fd["report"]["reference"]["normal_error"]["ang_deg"]
+    rows = [_row(targets[0], f"{err / own:.2f}x ({err:.3f} vs {own:.3f} deg; fd {fd_err:.3f} deg)" + smoke,
+                 _yes(err <= 0.5 * own and err < fd_err), "mesh.json", f"{poly['report']['vertices']} vertices"),
+            _row(targets[1], f"{poly['wall_seconds']:.1f} s" + smoke, _yes(poly["wall_seconds"] <= 60), "mesh.json",
+                 "stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in poly["report"]["seconds"].items())
+                 + f"; load average {meta.get('load_average', '?')} at start")]
+    large = runs.get(f"polyfit {big}^3") if big else None
+    if large is None:
+        rows.append(_row(targets[2], NOT_RUN, NOT_RUN, "mesh.json"))
+    else:
+        rows.append(_row(targets[2], f"{large['peak_rss_mb']:.0f} MB ({big}^3, {large['report']['vertices']} "
+                         "vertices)" + smoke, _yes(large["peak_rss_mb"] <= 2048), "mesh.json",
+                         f"{large['wall_seconds']:.0f} s"))
+    return rows
 
 
 def guard_failures(report: dict) -> list[str]:

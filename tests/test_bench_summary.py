@@ -113,7 +113,7 @@ def test_main_writes_both_files(summary, tmp_path, capsys):
     _write(tmp_path)
     summary.main(["--results", str(tmp_path)])
     data = json.loads((tmp_path / "bench.json").read_text())
-    assert len(data["targets"]) == 14
+    assert len(data["targets"]) == 17
     assert (tmp_path / "bench.md").read_text().startswith("# Performance report")
     assert "Targets met" in capsys.readouterr().out
 
@@ -178,3 +178,26 @@ def test_compile_rows_and_the_guard_that_fails_make_bench(summary, tmp_path, cap
         summary.main(["--results", str(tmp_path)])
     assert exit_info.value.code == 1
     assert "FAILED (make bench)" in capsys.readouterr().err
+
+
+def _mesh_run(err: float, own: float, wall: float, rss: float, reference: bool = True) -> dict:
+    report = {"vertices": 1000, "watertight": True, "seconds": {"extract": 1.0, "total": wall}}
+    if reference:
+        report["reference"] = {"normal_error": {"ang_deg": err}, "mesh_normal_error": {"ang_deg": own}}
+    return {"wall_seconds": wall, "peak_rss_mb": rss, "report": report}
+
+
+def test_mesh_rows(summary, tmp_path):
+    _write(tmp_path)
+    data = {"meta": {"date": "d", "resolution": 256, "large": 512, "load_average": 0.2},
+            "runs": {"polyfit 256^3": _mesh_run(0.73, 2.01, 44.0, 1100), "fd 256^3": _mesh_run(1.22, 2.01, 19.0, 900),
+                     "polyfit 512^3": _mesh_run(0, 0, 109.0, 1590, reference=False)}}
+    (tmp_path / "mesh.json").write_text(json.dumps(data))
+    rows = [r for r in summary.build(tmp_path)["targets"] if r["source"] == "mesh.json"]
+    assert [r["met"] for r in rows] == ["yes", "yes", "yes"]
+    assert "0.36x" in rows[0]["measured"]
+    data["runs"]["polyfit 256^3"] = _mesh_run(1.5, 2.01, 75.0, 1100)  # worse than FD and than 0.5x, too slow
+    data["runs"]["polyfit 512^3"]["peak_rss_mb"] = 2500
+    (tmp_path / "mesh.json").write_text(json.dumps(data))
+    rows = [r for r in summary.build(tmp_path)["targets"] if r["source"] == "mesh.json"]
+    assert [r["met"] for r in rows] == ["NO", "NO", "NO"]
