@@ -7,9 +7,11 @@ eager 0.29 s, compiled 0.07 s (4.1x), after a one-off compilation of about 20 s
 (a few seconds once inductor's on-disk cache is warm). ``dynamic=True`` compiles one
 graph for every batch size, so the operators' last, shorter chunk costs nothing extra.
 
-By default anything that needs gradients (autodiff normals, fine-tuning) runs the plain
-module: the wrapper only takes the compiled path when autograd is off, or neither the
-points nor the weights require gradients. ``training=True`` (``hnf train --compile``)
+Autodiff normals and GAD ask :meth:`CompiledField.no_grad_value_and_gradient` first: the
+field's spatial gradient in closed form (:meth:`HybridField.value_and_gradient`), compiled.
+Anything else that needs gradients (fine-tuning) runs the plain module: the wrapper only
+takes the compiled path when autograd is off, or neither the points nor the weights
+require gradients. ``training=True`` (``hnf train --compile``)
 also compiles forward passes that build a graph for one plain backward: a training step
 at 2^14 points measured 0.084 s compiled vs 0.225 s eager (one thread). torch.compile
 cannot differentiate twice, so double-backward losses (eikonal, fine-tuning) must call
@@ -50,6 +52,7 @@ class CompiledField(nn.Module):
         self.field = field
         self.training_graphs = training
         self._compiled: Any = None
+        self._compiled_gradient: Any = None
         self.fallback_reason: str | None = None
 
     @property
@@ -60,6 +63,27 @@ class CompiledField(nn.Module):
         if self.training_graphs or not torch.is_grad_enabled():
             return False
         return points.requires_grad or any(p.requires_grad for p in self.field.parameters())
+
+    def no_grad_value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Values and spatial gradients through the compiled closed form
+        (:meth:`HybridField.value_and_gradient`), or None where there is none (another
+        module, a failed compilation): the autodiff operators then use autograd.
+
+        Measured on the default ngp field, 2^14 points, two threads: 50.9 ms against 107.7 ms
+        for eager autograd (2.1x); equal to it to float32 rounding.
+        """
+        if self.fallback_reason is not None or not hasattr(self.field, "value_and_gradient") or len(points) < 2:
+            return None
+        if self._compiled_gradient is None:
+            self._compiled_gradient = torch.compile(self.field.value_and_gradient, dynamic=True)
+        try:
+            with torch.no_grad():
+                return self._compiled_gradient(points.detach().clone())
+        except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back to autograd, same results
+            self.fallback_reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            warnings.warn(f"torch.compile failed ({self.fallback_reason}); evaluating the field without it",
+                          RuntimeWarning, stacklevel=2)
+            return None
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2:

@@ -163,6 +163,37 @@ def interpolate_grid(table: torch.Tensor, coords: torch.Tensor, resolution: int,
     return torch.bmm(weights.unsqueeze(1), feats).squeeze(1)
 
 
+def interpolate_grid_with_gradient(table: torch.Tensor, coords: torch.Tensor, resolution: int,
+                                   table_size: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`interpolate_grid` and its derivative with respect to ``coords``, in closed form.
+
+    The weight of corner c is ``prod_i w_i(c)`` with ``w_i = 1 - t_i`` or ``t_i`` and
+    ``t_i = (x_i + 1) resolution / 2 - corner_i``, so ``d weight / d x_i`` replaces axis i's
+    factor by ``-resolution / 2`` or ``+resolution / 2``. Built from ordinary ops (no
+    autograd), so a loss on the gradient needs only a first-order backward.
+
+    table : (rows, F); coords : (N, d); returns features (N, F) and their gradients (N, d, F)
+    (row i: the derivative with respect to x_i; this layout keeps the MLP's products one GEMM).
+    """
+    corner, frac = grid_corners(coords, resolution)
+    index = corner_indices(corner, resolution, table_size)
+    feats = GatherRows.apply(table, index.long())  # (N, 2^d, F)
+    factors = torch.stack([1.0 - frac, frac], dim=-1).to(table.dtype)  # (N, d, 2)
+    slope = torch.tensor([-0.5 * resolution, 0.5 * resolution], dtype=table.dtype, device=coords.device)
+    d = coords.shape[-1]
+    # the weights and, per axis, the weights with that axis's factor differentiated: (d + 1, N, 2^d)
+    variants = [factors] + [torch.cat([factors[:, :i], slope.expand(len(frac), 1, 2), factors[:, i + 1:]], dim=1)
+                            for i in range(d)]
+    weights = torch.stack([combine_axes(v, "*") for v in variants], dim=1)  # (N, d + 1, 2^d)
+    if torch.compiler.is_compiling():  # no bmm under compile: see weighted_corner_sum
+        both = weights[:, :, 0:1] * feats[:, 0:1]
+        for c in range(1, feats.shape[1]):
+            both = both + weights[:, :, c:c + 1] * feats[:, c:c + 1]
+    else:
+        both = torch.bmm(weights, feats)  # (N, d + 1, F)
+    return both[:, 0], both[:, 1:]
+
+
 def weighted_corner_sum(weights: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
     """``sum_c weights[:, c] * feats[:, c]`` written out corner by corner: (N, 2^d), (N, 2^d, F) -> (N, F).
 
@@ -201,6 +232,12 @@ class MultiResolutionGrid(nn.Module):
                  for table, res, size in zip(self.tables, self.resolutions, self.table_sizes)]
         return torch.cat(feats, dim=-1)
 
+    def forward_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features (N, L*F) and their gradients with respect to the points (N, m, L*F)."""
+        parts = [interpolate_grid_with_gradient(table, points, res, size)
+                 for table, res, size in zip(self.tables, self.resolutions, self.table_sizes)]
+        return torch.cat([v for v, _ in parts], dim=-1), torch.cat([g for _, g in parts], dim=-1)
+
 
 class TriPlane(nn.Module):
     """Tri-plane encoding: bilinear features from the XY, YZ and XZ planes, summed.
@@ -225,6 +262,17 @@ class TriPlane(nn.Module):
             feat = interpolate_grid(plane, points[:, list(axes)], self.resolution, None)
             out = feat if out is None else out + feat
         return out
+
+    def forward_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features (N, F) and their gradients with respect to the points (N, m, F)."""
+        value = None
+        rows: list[torch.Tensor | None] = [None] * points.shape[1]
+        for plane, axes in zip(self.planes, self.axes):
+            feat, grad = interpolate_grid_with_gradient(plane, points[:, list(axes)], self.resolution, None)
+            value = feat if value is None else value + feat
+            for j, axis in enumerate(axes):
+                rows[axis] = grad[:, j] if rows[axis] is None else rows[axis] + grad[:, j]
+        return value, torch.stack(rows, dim=1)
 
 
 def grid_tables(config: FieldConfig) -> list[tuple[int, bool]]:

@@ -32,6 +32,39 @@ class HybridField(nn.Module):
         out = self.mlp(self.encoding(points))
         return out.squeeze(-1) if self.config.out_dim == 1 else out
 
+    def value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Values and spatial gradients, computed forward (no autograd through the points).
+
+        The encoding's Jacobian comes in closed form (:meth:`forward_with_gradient`), and the
+        MLP carries it forward layer by layer (``J <- W J``, zeroed where a ReLU is off), so
+        the result equals ``torch.autograd.grad`` to float32 rounding, and a loss on the
+        gradient needs only a first-order backward.
+
+        points : (N, m) in [-1, 1]^m. Returns values (N,) and gradients (N, m) for a scalar
+        field, else (N, out_dim) and (N, out_dim, m).
+
+        Examples
+        --------
+        >>> field = HybridField(FieldConfig(log2_table_size=10, levels=4, max_res=64))
+        >>> x = torch.rand(5, 3) * 2 - 1
+        >>> value, grad = field.value_and_gradient(x)
+        >>> ad = torch.autograd.grad(field(x.requires_grad_()).sum(), x)[0]
+        >>> bool(torch.allclose(grad, ad, atol=1e-6)), value.shape, grad.shape
+        (True, torch.Size([5]), torch.Size([5, 3]))
+        """
+        z, grad = self.encoding.forward_with_gradient(points)  # (N, C), (N, m, C)
+        for layer in self.mlp:
+            if isinstance(layer, nn.Linear):
+                z = layer(z)
+                grad = grad @ layer.weight.T  # (N, m, in) @ (in, out): one GEMM over N * m rows
+            else:  # ReLU
+                on = z > 0
+                z = z * on
+                grad = grad * on.unsqueeze(1)
+        if self.config.out_dim == 1:
+            return z.squeeze(-1), grad.squeeze(-1)
+        return z, grad.transpose(1, 2)
+
     def grid_parameters(self) -> list[nn.Parameter]:
         return list(self.encoding.parameters())
 
@@ -84,3 +117,9 @@ class NormalizedField(nn.Module):
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         return self.field(self.to_normalized(points)) / self.scale
+
+    def value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Values (original units) and gradients in the original frame (see
+        :meth:`HybridField.value_and_gradient`): the scale cancels in the gradient."""
+        value, grad = self.field.value_and_gradient(self.to_normalized(points))
+        return value / self.scale, grad

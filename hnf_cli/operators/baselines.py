@@ -43,7 +43,15 @@ def _check_count(value: int, name: str) -> int:
 
 
 def _ad_kernel(field: Field, x: torch.Tensor, create_graph: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """AD gradient at ``x`` (must require grad): returns (values (n,), grad (n, m))."""
+    """AD gradient at ``x`` (must require grad): returns (values (n,), grad (n, m)).
+
+    A field that offers ``no_grad_value_and_gradient`` (a compiled hnf field: the gradient in
+    closed form, equal to autograd's to float32 rounding) is asked first when no graph is kept.
+    """
+    fast = getattr(field, "no_grad_value_and_gradient", None) if not create_graph else None
+    result = fast(x) if fast is not None else None
+    if result is not None:
+        return _scalar(result[0], x.shape[0]), result[1]
     y = _scalar(field(x), x.shape[0])
     (g,) = torch.autograd.grad(y.sum(), x, create_graph=create_graph)
     return y, g
