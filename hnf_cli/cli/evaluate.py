@@ -62,7 +62,7 @@ def evaluate(
     chunk: ChunkOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
-    compile_field: CompileOpt = False,
+    compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -128,7 +128,7 @@ def sweep_sigma(
     chunk: ChunkOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
-    compile_field: CompileOpt = False,
+    compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print only the best value (for shell capture); "

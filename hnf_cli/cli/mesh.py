@@ -10,6 +10,7 @@ import typer
 
 from hnf_cli.cli.options import (
     ChunkOpt,
+    CompileOpt,
     DeviceOpt,
     ForceOpt,
     HOpt,
@@ -50,10 +51,7 @@ def mesh(
     max_memory: MemOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
-    compile_field: Annotated[Optional[bool], typer.Option("--compile/--no-compile", help="Evaluate the field "
-                                                          "through torch.compile. Default: when the job makes "
-                                                          "over 10^7 field evaluations (256^3 with the default "
-                                                          "fit: yes).")] = None,
+    compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,

@@ -36,9 +36,10 @@ MemOpt = Annotated[Optional[float], typer.Option("--max-memory", help="Memory bu
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its periodic "
                                           "state OUTPUT.resume (same options and seed: same result).")]
 SaveEveryOpt = Annotated[int, typer.Option("--save-every", help="Steps between resume states (0: none).")]
-CompileOpt = Annotated[bool, typer.Option("--compile", help="Evaluate the field through torch.compile: about 4x "
-                                          "faster sampling operators on a CPU, after a one-off compilation of "
-                                          "~20 s (cached on disk). Worth it above ~10^7 field evaluations.")]
+CompileOpt = Annotated[Optional[bool], typer.Option("--compile/--no-compile", help="Evaluate the field through "
+                                                    "torch.compile (about 4x faster field evaluations on a CPU, "
+                                                    "after a one-off compilation of 10-50 s, cached on disk). "
+                                                    "Default: when the job makes over 10^7 field evaluations.")]
 MeshOpt = Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh: add accuracy metrics against "
                                                  "its ground truth (closest mesh point) to the report.")]
 EvalPointsOpt = Annotated[int, typer.Option("--eval-points", help="Ground-truth surface samples (the paper: "

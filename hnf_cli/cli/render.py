@@ -56,7 +56,7 @@ def render(
     = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
-    compile_field: CompileOpt = False,
+    compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,

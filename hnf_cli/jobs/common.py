@@ -105,9 +105,21 @@ def resolve_device(name: str) -> Any:
     raise HnfUsageError(f"--device {name!r} is not a valid device; use cpu, cuda or cuda:N")
 
 
-def maybe_compiled(field, enabled: bool):
-    """``field`` wrapped by :func:`~hnf_cli.fields.compiled.compile_field` for ``--compile``."""
-    if not enabled:
+COMPILE_BREAK_EVEN = 10**7
+"""Field evaluations above which ``--compile`` pays for its one-off compilation (10-50 s cold,
+a few seconds from inductor's disk cache; measured in docs/commands.md)."""
+
+
+def compile_wanted(compile_field: bool | None, evaluations: int) -> bool:
+    """``--compile`` / ``--no-compile`` as given, else (None, the default) whether a job of about
+    ``evaluations`` field evaluations is above :data:`COMPILE_BREAK_EVEN`."""
+    return evaluations > COMPILE_BREAK_EVEN if compile_field is None else bool(compile_field)
+
+
+def maybe_compiled(field, enabled: bool | None, evaluations: int = 0):
+    """``field`` wrapped by :func:`~hnf_cli.fields.compiled.compile_field` when
+    :func:`compile_wanted` says so."""
+    if not compile_wanted(enabled, evaluations):
         return field
     from hnf_cli.fields.compiled import compile_field
 
@@ -156,8 +168,9 @@ def load_truth(ckpt: Any, mesh: Path, n_points: int, seed: int, device: Any, rep
 
 def prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], force: bool, device: str,
                      eval_points: int, seed: int, reporter: Reporter, show_status: bool,
-                     compile_field: bool = False) -> tuple[Any, Any, Any]:
-    """Checks and loading shared by evaluate and sweep-sigma: (checkpoint, truth, device)."""
+                     compile_field: bool | None = None, evaluations: int = 0) -> tuple[Any, Any, Any]:
+    """Checks and loading shared by evaluate and sweep-sigma: (checkpoint, truth, device);
+    ``evaluations`` is the job's rough count of field evaluations (for the automatic --compile)."""
     from hnf_cli.fields.checkpoint import load_checkpoint
     from hnf_cli.io.atomic import check_output_path
 
@@ -167,7 +180,7 @@ def prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], fo
         raise HnfFileNotFoundError(f"mesh {mesh} does not exist; check the path")
     torch_device = resolve_device(device)
     ckpt = load_checkpoint(checkpoint, torch_device)
-    ckpt.field = maybe_compiled(ckpt.field, compile_field)
+    ckpt.field = maybe_compiled(ckpt.field, compile_field, evaluations)
     truth = load_truth(ckpt, mesh, eval_points, seed, torch_device, reporter, show_status)
     return ckpt, truth, torch_device
 

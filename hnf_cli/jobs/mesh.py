@@ -23,7 +23,15 @@ from typing import Any
 import numpy as np
 
 from hnf_cli.errors import HnfUsageError
-from hnf_cli.jobs.common import SILENT, Reporter, check_reference_mesh, check_seed, maybe_compiled, resolve_device
+from hnf_cli.jobs.common import (
+    SILENT,
+    Reporter,
+    check_reference_mesh,
+    check_seed,
+    compile_wanted,
+    maybe_compiled,
+    resolve_device,
+)
 from hnf_cli.methods import CURVATURE_METHODS, GRADIENT_METHODS, OperatorOptions
 
 MESH_NORMALS: tuple[str, ...] = (*sorted(GRADIENT_METHODS), "mesh")
@@ -33,8 +41,6 @@ MESH_SAMPLER, MESH_K = "sobol", 128
 """The fit's samples per vertex. Chosen on the demo torus field (exact normals, 8192 surface
 points, seed 3; not the bunny the docs report): iid k = 256 0.370 deg in 7.4 s, Sobol
 k = 128 0.327 deg in 4.3 s, Sobol k = 64 0.411 deg, shared k = 64 0.376 deg in 2.9 s."""
-COMPILE_BREAK_EVEN = 10**7
-"""Field evaluations above which ``--compile`` pays for its one-off compilation (docs/commands.md)."""
 
 
 def expected_evaluations(options: MeshOptions) -> int:
@@ -120,7 +126,7 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
     ``output`` ends in .ply, .obj, .off or .glb (default ``CKPT-mesh.ply``); the report goes
     to ``OUTPUT.report.json``. Nothing is written when anything fails. ``compile_field``
     None (the default) compiles the field when :func:`expected_evaluations` exceeds
-    :data:`COMPILE_BREAK_EVEN` (256^3 with the default fit: yes; 128^3: no).
+    :data:`~hnf_cli.jobs.common.COMPILE_BREAK_EVEN` (256^3 with the default fit: yes; 128^3: no).
 
     Examples
     --------
@@ -152,7 +158,7 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
         raise HnfUsageError(f"hnf mesh needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
     plain_field = ckpt.field
     auto = compile_field is None
-    compile_field = expected_evaluations(options) > COMPILE_BREAK_EVEN if auto else compile_field
+    compile_field = compile_wanted(compile_field, expected_evaluations(options))
     ckpt.field = maybe_compiled(ckpt.field, compile_field)
     seconds: dict[str, float] = {}
     started = time.perf_counter()

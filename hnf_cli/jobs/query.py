@@ -43,7 +43,7 @@ class QueryReport:
 
 def query_normals(checkpoint: str | Path, output: str | None = None, *, options: Any = None,
                   points: str | None = None, n: int = 4096, mesh: Path | None = None, device: str = "cpu",
-                  compile_field: bool = False, force: bool = False, reporter: Reporter = SILENT) -> QueryReport:
+                  compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT) -> QueryReport:
     """Normals of a checkpoint's field at ``points`` (a file, mesh frame) or ``n`` points on its zero
     level set, by ``options`` (:class:`~hnf_cli.query.OperatorOptions`; lengths in the normalised frame)."""
     return _query("normals", Path(checkpoint), output, points, n, options, None, device, force, reporter,
@@ -52,7 +52,7 @@ def query_normals(checkpoint: str | Path, output: str | None = None, *, options:
 
 def query_curvature(checkpoint: str | Path, output: str | None = None, *, quantity: str = "mean",
                     options: Any = None, points: str | None = None, n: int = 4096, mesh: Path | None = None,
-                    device: str = "cpu", compile_field: bool = False, force: bool = False,
+                    device: str = "cpu", compile_field: bool | None = None, force: bool = False,
                     colormap: bool = True, reporter: Reporter = SILENT) -> QueryReport:
     """Curvature ``quantity`` (mean, gaussian, laplacian, principal, hessian) of a checkpoint's field,
     in the source frame's units, at the points :func:`query_normals` would use."""
@@ -62,7 +62,7 @@ def query_curvature(checkpoint: str | Path, output: str | None = None, *, quanti
 
 def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, n: int, opts: Any,
            quantity: str | None, device: str, force: bool, reporter: Reporter, colormap: bool = True,
-           mesh: Path | None = None, compile_field: bool = False) -> QueryReport:
+           mesh: Path | None = None, compile_field: bool | None = None) -> QueryReport:
     """Shared body of `normals` and `curvature`: points, operator, frames, files, report."""
     from hnf_cli import __version__
     from hnf_cli.fields.checkpoint import load_checkpoint
@@ -97,9 +97,13 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         check_output_path(report_path, force)
     torch_device = resolve_device(device)
     ckpt = load_checkpoint(checkpoint, torch_device, max_memory_mb=opts.max_memory_mb)
-    ckpt.field = maybe_compiled(ckpt.field, compile_field)
     started = time.perf_counter()
-    pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
+    if points is not None:  # read first: the number of points decides the automatic --compile
+        pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
+    per_point = _evaluations_per_point(opts, quantity, ckpt.config.dim)
+    ckpt.field = maybe_compiled(ckpt.field, compile_field, (n if points is None else len(pts)) * per_point)
+    if points is None:
+        pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
     with reporter.bar(kind, len(pts)) as update:
         if quantity is None:
             results = compute_normals(ckpt.field, pts, opts, progress=update)
@@ -111,7 +115,9 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         "command": kind, "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256,
         "output": out, "points": int(len(pts)), "points_from": origin,
         **({"quantity": quantity} if quantity else {}), "settings": opts.to_attrs(),
-        "device": str(torch_device), "seconds": seconds, "points_per_second": len(pts) / max(seconds, 1e-9),
+        "device": str(torch_device), "compiled": hasattr(ckpt.field, "fallback_reason")
+        and ckpt.field.fallback_reason is None,
+        "seconds": seconds, "points_per_second": len(pts) / max(seconds, 1e-9),
         "gradient_norm": gradient_norm_stats(results["gradient"]),
     }
     accuracy = analytic_accuracy(ckpt, pts, results, quantity)
@@ -134,6 +140,18 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         write_json_report(report_path, report, force=force)
         report["report"] = str(report_path)
     return QueryReport(output=out, report_path=report_path, points=source_points, values=datasets, report=report)
+
+
+def _evaluations_per_point(opts: Any, quantity: str | None, dim: int) -> int:
+    """Field evaluations per query point of an operator, for the automatic ``--compile``
+    (only gradient-free evaluations and the compiled closed-form gradient benefit)."""
+    if opts.method in ("polyfit", "gad"):
+        return opts.k
+    if opts.method == "fd":
+        return 2 * dim * dim if quantity else 2 * dim
+    if opts.method == "sfd":
+        return 2 * opts.samples
+    return 1
 
 
 def _mesh_accuracy(ckpt: Any, mesh: Path, source_points: np.ndarray, datasets: dict, quantity: str | None,

@@ -77,7 +77,7 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
                  error_max: float = 10.0, background: str = "white", sigma: float = METHODS["polyfit"].default,
                  gad_sigma: float = METHODS["gad"].default, h: float = METHODS["fd"].default,
                  sfd_h: float = METHODS["sfd"].default, k: int = 256, sampler: str = "iid", degree: int = 1,
-                 chunk: int | None = None, seed: int = 0, device: str = "cpu", compile_field: bool = False,
+                 chunk: int | None = None, seed: int = 0, device: str = "cpu", compile_field: bool | None = None,
                  force: bool = False, reporter: Reporter = SILENT) -> RenderReport:
     """Render a checkpoint's field shaded with each method's normals, side by side, to a PNG.
 
@@ -129,7 +129,8 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
     ckpt = load_checkpoint(checkpoint, torch_device)
     if ckpt.config.dim != 3:
         raise HnfUsageError(f"hnf render needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
-    field = maybe_compiled(ckpt.field, compile_field)
+    # about a quarter of the pixels show the surface; the fit takes k evaluations at each
+    field = maybe_compiled(ckpt.field, compile_field, width * height // 4 * k * len(method_list))
     if reference is not None:  # read the mesh before the long work, so a bad file fails at once
         from hnf_cli.evaluation.ground_truth import load_mesh_arrays
 
