@@ -250,6 +250,7 @@ def mesh_rows(data: dict | None) -> list[dict]:
         return [_row(t, NOT_RUN, NOT_RUN, "mesh.json") for t in targets]
     runs, meta, smoke = data["runs"], data["meta"], _smoke(data)
     r, big = meta["resolution"], meta.get("large")
+    targets = tuple(t.replace("256^3", f"{r}^3").replace("512^3", f"{big or 512}^3") for t in targets)
     poly, fd = runs[f"polyfit {r}^3"], runs[f"fd {r}^3"]
     err = poly["report"]["reference"]["normal_error"]["ang_deg"]
     own = poly["report"]["reference"]["mesh_normal_error"]["ang_deg"]
