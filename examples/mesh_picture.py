@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from hnf_cli.geometry.extraction import area_weighted_vertex_normals
+from hnf_cli.evaluation.ground_truth import vertex_normals
 from hnf_cli.rendering.camera import fit_distance_to_points, orbit_camera
 from hnf_cli.rendering.figure import Panel, compose_figure
 from hnf_cli.rendering.mesh_rays import cast_mesh_rays
@@ -35,7 +35,7 @@ def main() -> None:
     vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     raw = mesh.metadata["_ply_raw"]["vertex"]["data"]
     file_normals = np.column_stack([raw["nx"], raw["ny"], raw["nz"]]).astype(np.float64)
-    own_normals = area_weighted_vertex_normals(vertices, faces)
+    own_normals = vertex_normals(vertices, faces)
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     target = (lo + hi) / 2
     camera = orbit_camera(target, 1.0, args.azimuth, args.elevation, width=args.resolution, height=args.resolution)

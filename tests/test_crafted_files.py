@@ -248,3 +248,14 @@ def test_max_memory_bounds_the_checkpoint_too(tiny, tmp_path):
     result = run_limited(["normals", str(tiny.checkpoint), "--n", "16", "--max-memory", "0.01", "-o",
                           str(tmp_path / "o.h5")], tmp_path)
     assert_refused(result, "over the budget")
+
+
+@pytest.mark.parametrize("value, needle", [("lots", "not a number"), ("-5", "positive")])
+def test_a_bad_budget_variable_is_a_usage_error(tiny, tmp_path, capsys, monkeypatch, value, needle):
+    from tests.conftest import assert_one_line_error, run_cli
+
+    monkeypatch.setenv("HNF_MAX_MEMORY_MB", value)
+    code, _, err = run_cli(["normals", str(tiny.checkpoint), "--n", "16", "-o", str(tmp_path / "o.h5"), "--quiet"],
+                           capsys)
+    assert_one_line_error(code, err, 2, "HNF_MAX_MEMORY_MB", needle)
+    assert not (tmp_path / "o.h5").exists()

@@ -10,7 +10,8 @@ import pytest
 import torch
 import trimesh
 
-from hnf_cli.geometry.extraction import area_weighted_vertex_normals, extract_surface, snap_to_surface
+from hnf_cli.evaluation.ground_truth import vertex_normals
+from hnf_cli.geometry.extraction import extract_surface, snap_to_surface
 from hnf_cli.io.mesh_files import write_mesh
 from tests.conftest import assert_one_line_error, run_cli
 from tests.reliability_support import CENTER, RADIUS, listing, tiny_field
@@ -51,7 +52,7 @@ def test_vertices_lie_on_the_level_set_and_normals_point_outward():
     assert np.abs(values).max() < 0.1 * cell  # linear interpolation of a smooth SDF: well under a cell
     x = torch.from_numpy(v).requires_grad_(True)
     (g,) = torch.autograd.grad(torus_sdf(x).sum(), x)
-    cosines = (area_weighted_vertex_normals(v, f) * g.numpy()).sum(axis=1)
+    cosines = (vertex_normals(v, f) * g.numpy()).sum(axis=1)
     assert cosines.min() > 0.95
 
 
@@ -97,7 +98,7 @@ def _read_ply(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
 def test_mesh_files_against_independent_readers(tmp_path):
     box = trimesh.creation.icosphere(subdivisions=2)
     v, f = np.asarray(box.vertices), np.asarray(box.faces)
-    n = area_weighted_vertex_normals(v, f)
+    n = vertex_normals(v, f)
     quality = v[:, 2].copy()
     colors = (np.arange(len(v) * 3).reshape(-1, 3) % 256).astype(np.uint8)
     write_mesh(tmp_path / "m.ply", v, f, normals=n, scalars={"mean_curvature": quality, "quality": quality},

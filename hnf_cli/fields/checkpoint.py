@@ -146,7 +146,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", *,
         check_allocation(f"checkpoint {path}: field {_describe(config)}", field_memory_bytes(config), budget,
                          "a corrupt or crafted config? "
                          f"{recreate}, or raise the budget (HNF_MAX_MEMORY_MB, or --max-memory where a command has it)")
-        mismatch = _weights_mismatch(data["state_dict"], parameter_shapes(config))
+        mismatch = weights_mismatch(data["state_dict"], parameter_shapes(config))
         if mismatch:
             raise HnfError(f"checkpoint {path} is damaged: its weights do not match its field config "
                            f"({config.arch}: {mismatch}); {recreate}")
@@ -188,7 +188,7 @@ def _describe(config: FieldConfig) -> str:
             f"{config.min_res}..{config.max_res}{size}, MLP {config.layers} x {config.hidden}")
 
 
-def _weights_mismatch(state: Any, expected: dict[str, torch.Size]) -> str | None:
+def weights_mismatch(state: Any, expected: dict[str, torch.Size]) -> str | None:
     """What differs between a file's state dict and the config's weight shapes, or None."""
     if not isinstance(state, dict):
         return "the weights are not a name -> tensor table"

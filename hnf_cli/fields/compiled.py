@@ -80,9 +80,7 @@ class CompiledField(nn.Module):
             with torch.no_grad():
                 return self._compiled_gradient(points.detach().clone())
         except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back to autograd, same results
-            self.fallback_reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-            warnings.warn(f"torch.compile failed ({self.fallback_reason}); evaluating the field without it",
-                          RuntimeWarning, stacklevel=2)
+            self._give_up(exc)
             return None
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
@@ -97,10 +95,14 @@ class CompiledField(nn.Module):
         try:
             return self._compiled(points)
         except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, same results
-            self.fallback_reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-            warnings.warn(f"torch.compile failed ({self.fallback_reason}); evaluating the field without it",
-                          RuntimeWarning, stacklevel=2)
+            self._give_up(exc)
             return self.field(points)
+
+    def _give_up(self, exc: Exception) -> None:
+        """Record why compilation failed and warn once; the plain module serves from then on."""
+        self.fallback_reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        warnings.warn(f"torch.compile failed ({self.fallback_reason}); evaluating the field without it",
+                      RuntimeWarning, stacklevel=3)
 
 
 def compile_field(field: nn.Module, training: bool = False) -> CompiledField:

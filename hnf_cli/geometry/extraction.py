@@ -262,13 +262,3 @@ def snap_to_surface(field: torch.nn.Module, vertices: np.ndarray, *, steps: int 
         before = float(torch.cat(residual_before).mean())
         after = float(torch.cat(residual_after).mean())
     return torch.cat(out).double().numpy(), {"mean_abs_value_before": before, "mean_abs_value_after": after}
-
-
-def area_weighted_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unit vertex normals (V, 3): the sum of adjacent face normals weighted by face area."""
-    v = vertices[faces]
-    face_normals = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # length = 2 * area
-    normals = np.zeros_like(vertices)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], face_normals)
-    return normals / np.linalg.norm(normals, axis=1, keepdims=True).clip(1e-300)

@@ -116,6 +116,24 @@ def compile_wanted(compile_field: bool | None, evaluations: int) -> bool:
     return evaluations > COMPILE_BREAK_EVEN if compile_field is None else bool(compile_field)
 
 
+def evaluations_per_point(method: str, *, k: int, samples: int = 1, dim: int = 3,
+                          curvature: bool = False) -> int:
+    """Field evaluations per query point of an operator, for the automatic ``--compile``
+    (gradient-free evaluations and the compiled closed-form gradient of ad / gad)."""
+    if method in ("polyfit", "gad"):
+        return k
+    if method == "fd":
+        return 2 * dim * dim if curvature else 2 * dim
+    if method == "sfd":
+        return 2 * samples
+    return 1
+
+
+def is_compiled(field) -> bool:
+    """Whether ``field`` evaluates through torch.compile (wrapped, and compilation has not failed)."""
+    return hasattr(field, "fallback_reason") and field.fallback_reason is None
+
+
 def maybe_compiled(field, enabled: bool | None, evaluations: int = 0):
     """``field`` wrapped by :func:`~hnf_cli.fields.compiled.compile_field` when
     :func:`compile_wanted` says so."""

@@ -29,6 +29,8 @@ from hnf_cli.jobs.common import (
     check_reference_mesh,
     check_seed,
     compile_wanted,
+    evaluations_per_point,
+    is_compiled,
     maybe_compiled,
     resolve_device,
 )
@@ -45,12 +47,12 @@ k = 128 0.327 deg in 4.3 s, Sobol k = 64 0.411 deg, shared k = 64 0.376 deg in 2
 
 def expected_evaluations(options: MeshOptions) -> int:
     """Field evaluations a mesh job will make, roughly: marching cubes near the surface (about
-    15 % of the grid for a shape filling the cube) and the operator at about 3 R^2 vertices."""
-    r = options.resolution
-    per_vertex = {"polyfit": options.operator.k, "gad": 0, "ad": 0, "mesh": 0, "fd": 6,
-                  "sfd": 2 * options.operator.samples}[options.normals]
+    15 % of the grid for a shape filling the cube) and the operators at about 3 R^2 vertices."""
+    r, op = options.resolution, options.operator
+    per_vertex = 0 if options.normals == "mesh" else evaluations_per_point(options.normals, k=op.k,
+                                                                            samples=op.samples)
     if options.curvature != "none":
-        per_vertex += options.operator.k if options.curvature_method == "polyfit" else 0
+        per_vertex += evaluations_per_point(options.curvature_method, k=op.k, curvature=True)
     return int(0.15 * r**3 + 3 * r**2 * per_vertex)
 
 
@@ -136,8 +138,9 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
     """
     import trimesh
 
+    from hnf_cli.evaluation.ground_truth import vertex_normals
     from hnf_cli.fields.checkpoint import load_checkpoint
-    from hnf_cli.geometry.extraction import area_weighted_vertex_normals, extract_surface, snap_to_surface
+    from hnf_cli.geometry.extraction import extract_surface, snap_to_surface
     from hnf_cli.io.atomic import check_output_path
     from hnf_cli.io.limits import memory_budget_bytes
     from hnf_cli.io.mesh_files import check_mesh_output, write_mesh
@@ -175,7 +178,7 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
                                                   max_step=2.0 / (options.resolution - 1), device=torch_device)
         snap.update(steps=options.snap_steps, **residuals)
         seconds["snap"] = time.perf_counter() - t0
-    mesh_normals = area_weighted_vertex_normals(vertices, faces)
+    mesh_normals = vertex_normals(vertices, faces)
     normals, scalars = mesh_normals, {}
     if options.normals != "mesh" or options.curvature != "none":
         normals, scalars, timing = _vertex_derivatives(ckpt, vertices, options, torch_device, reporter)
@@ -196,7 +199,7 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
         "settings": {**options.operator.to_attrs(), "method": options.normals,
                      **({"curvature_method": options.curvature_method} if options.curvature != "none" else {})},
         "device": str(torch_device), "frame": "source (mesh) frame; sigma and h in the normalised frame",
-        "compiled": bool(compile_field) and getattr(ckpt.field, "fallback_reason", None) is None,
+        "compiled": is_compiled(ckpt.field),
         "compile_choice": "auto" if auto else "given",
     }
     if reference is not None:
@@ -216,7 +219,7 @@ def _vertex_derivatives(ckpt: Any, vertices: np.ndarray, options: MeshOptions, d
     """Operator normals and the curvature at the vertices (normalised frame in, source units out)."""
     import torch
 
-    from hnf_cli.query import QUANTITY_SCALE_POWER, compute_curvature, compute_normals
+    from hnf_cli.query import QUANTITY_DATASET, compute_curvature, compute_normals, to_source_frame
 
     points = torch.from_numpy(vertices).float().to(device)
     timing: dict[str, float] = {}
@@ -226,7 +229,7 @@ def _vertex_derivatives(ckpt: Any, vertices: np.ndarray, options: MeshOptions, d
         with reporter.bar(f"{options.normals} normals", len(points)) as update:
             out = compute_normals(ckpt.field, points, replace(options.operator, method=options.normals),
                                   progress=update)
-        normals = out["normals"].detach().double().cpu().numpy()
+        normals = to_source_frame(ckpt, points, out)[1]["normals"]
         timing["normals"] = time.perf_counter() - t0
     scalars: dict[str, np.ndarray] = {}
     if options.curvature != "none":
@@ -234,8 +237,7 @@ def _vertex_derivatives(ckpt: Any, vertices: np.ndarray, options: MeshOptions, d
         with reporter.bar(f"{options.curvature} curvature", len(points)) as update:
             out = compute_curvature(ckpt.field, points, options.curvature,
                                     replace(options.operator, method=options.curvature_method), progress=update)
-        value = out[options.curvature].detach().double().cpu().numpy()
-        value = value * ckpt.scale ** QUANTITY_SCALE_POWER[options.curvature]
+        value = to_source_frame(ckpt, points, out, options.curvature)[1][QUANTITY_DATASET[options.curvature]]
         if options.curvature == "principal":
             scalars["k1"], scalars["k2"] = value[:, 0], value[:, 1]
             scalars["quality"] = 0.5 * (value[:, 0] + value[:, 1])  # their mean: the mean curvature

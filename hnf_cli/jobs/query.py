@@ -19,6 +19,8 @@ from hnf_cli.jobs.common import (
     check_memory,
     check_reference_mesh,
     check_seed,
+    evaluations_per_point,
+    is_compiled,
     maybe_compiled,
     resolve_device,
     warn_if_other_mesh,
@@ -100,7 +102,8 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     started = time.perf_counter()
     if points is not None:  # read first: the number of points decides the automatic --compile
         pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
-    per_point = _evaluations_per_point(opts, quantity, ckpt.config.dim)
+    per_point = evaluations_per_point(opts.method, k=opts.k, samples=opts.samples, dim=ckpt.config.dim,
+                                      curvature=quantity is not None)
     ckpt.field = maybe_compiled(ckpt.field, compile_field, (n if points is None else len(pts)) * per_point)
     if points is None:
         pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
@@ -115,8 +118,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         "command": kind, "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256,
         "output": out, "points": int(len(pts)), "points_from": origin,
         **({"quantity": quantity} if quantity else {}), "settings": opts.to_attrs(),
-        "device": str(torch_device), "compiled": hasattr(ckpt.field, "fallback_reason")
-        and ckpt.field.fallback_reason is None,
+        "device": str(torch_device), "compiled": is_compiled(ckpt.field),
         "seconds": seconds, "points_per_second": len(pts) / max(seconds, 1e-9),
         "gradient_norm": gradient_norm_stats(results["gradient"]),
     }
@@ -140,18 +142,6 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         write_json_report(report_path, report, force=force)
         report["report"] = str(report_path)
     return QueryReport(output=out, report_path=report_path, points=source_points, values=datasets, report=report)
-
-
-def _evaluations_per_point(opts: Any, quantity: str | None, dim: int) -> int:
-    """Field evaluations per query point of an operator, for the automatic ``--compile``
-    (only gradient-free evaluations and the compiled closed-form gradient benefit)."""
-    if opts.method in ("polyfit", "gad"):
-        return opts.k
-    if opts.method == "fd":
-        return 2 * dim * dim if quantity else 2 * dim
-    if opts.method == "sfd":
-        return 2 * opts.samples
-    return 1
 
 
 def _mesh_accuracy(ckpt: Any, mesh: Path, source_points: np.ndarray, datasets: dict, quantity: str | None,

@@ -93,12 +93,12 @@ def load_resume_state(path: str | Path, job: str, settings: dict[str, Any]) -> d
 
 def check_resumed_weights(weights: Any, module: torch.nn.Module, path: str | Path) -> None:
     """Raise :class:`HnfError` unless ``weights`` has exactly ``module``'s names and shapes."""
-    expected = {name: value.shape for name, value in module.state_dict().items()}
-    ok = isinstance(weights, dict) and set(weights) == set(expected) and all(
-        isinstance(weights[name], torch.Tensor) and weights[name].shape == shape for name, shape in expected.items())
-    if not ok:
+    from hnf_cli.fields.checkpoint import weights_mismatch
+
+    mismatch = weights_mismatch(weights, {name: value.shape for name, value in module.state_dict().items()})
+    if mismatch:
         raise HnfError(f"resume state {path} holds weights that do not match the field being trained "
-                       "(corrupt or crafted); delete it to start over")
+                       f"({mismatch}; corrupt or crafted); delete it to start over")
 
 
 def remove_resume_state(path: str | Path) -> None:
