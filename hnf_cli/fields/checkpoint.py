@@ -4,7 +4,8 @@ Layout (a dict; every value is a tensor, str, int, float, bool, None, list or di
 so ``torch.load(weights_only=True)`` loads it without unpickling arbitrary objects)::
 
     format          "hnf-field"
-    version         FORMAT_VERSION (int); newer files are refused with a hint to upgrade
+    version         1 for native fields, 2 for tcnn-layout fields (FORMAT_VERSION, the newest
+                    this hnf reads); newer files are refused with a hint to upgrade
     hnf_version     version of hnf that wrote the file
     config          FieldConfig as a dict
     state_dict      the field's weights (normalised frame)
@@ -37,7 +38,10 @@ from hnf_cli.io.atomic import atomic_output
 from hnf_cli.io.limits import check_allocation, check_torch_archive, memory_budget_bytes
 
 FORMAT_NAME = "hnf-field"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""Newest checkpoint format read and written: version 2 added the tcnn layout (config keys of
+:data:`~hnf_cli.fields.config.TCNN_KEYS`); native fields are still written as version 1, so
+older hnf versions keep reading them."""
 
 
 @dataclass
@@ -64,7 +68,7 @@ class Checkpoint:
         state = {k: v.detach().cpu().contiguous() for k, v in self.field.state_dict().items()}
         return {
             "format": FORMAT_NAME,
-            "version": FORMAT_VERSION,
+            "version": 1 if self.config.layout == "native" else FORMAT_VERSION,
             "hnf_version": __version__,
             "config": self.config.to_dict(),
             "state_dict": state,

@@ -9,6 +9,17 @@ from typing import Any
 from hnf_cli.errors import HnfUsageError
 
 ARCHITECTURES = ("ngp", "dense", "triplane")
+LAYOUTS = ("native", "tcnn")
+"""``native``: hnf's own grids and biased ReLU MLP; ``tcnn``: tiny-cuda-nn's GridEncoding and
+bias-free MLP, evaluated as tiny-cuda-nn defines them (:mod:`hnf_cli.fields.tcnn`)."""
+TCNN_GRID_TYPES = ("Hash", "Dense", "Tiled")
+TCNN_INTERPOLATIONS = ("Linear", "Smoothstep", "Nearest")
+TCNN_HASHES = ("CoherentPrime", "Prime", "ReversedPrime")
+TCNN_ACTIVATIONS = ("None", "ReLU", "LeakyReLU", "Exponential", "Sine", "Sigmoid", "Squareplus", "Softplus", "Tanh")
+TCNN_NETWORKS = ("FullyFusedMLP", "CutlassMLP")
+TCNN_INPUT_MAPS = ("unit", "signed")
+"""How points reach a tcnn encoding: ``unit`` feeds x (the field lives on [0, 1]^m, as in
+instant-ngp), ``signed`` feeds (x + 1) / 2 (the field lives on [-1, 1]^m, as hnf trains)."""
 
 SIZE_LIMITS = {
     "out_dim": 1024,
@@ -21,6 +32,11 @@ SIZE_LIMITS = {
 }
 """Upper bound of each integer size of a :class:`FieldConfig` (far above any real field:
 Instant NGP uses 16 levels of 2 features, resolutions up to a few thousand, 64-wide MLPs)."""
+
+
+TCNN_KEYS = ("layout", "grid_type", "base_resolution", "per_level_scale", "interpolation", "hash", "activation",
+             "output_activation", "network", "input_map")
+"""The :class:`FieldConfig` fields added with the tcnn layout (absent from native checkpoints)."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +71,30 @@ class FieldConfig:
     """Number of hidden MLP layers (ReLU)."""
     init_scale: float = 1e-4
     """Grid features are initialised uniformly in [-init_scale, init_scale]."""
+    layout: str = "native"
+    """``native`` or ``tcnn`` (see :data:`LAYOUTS`); older checkpoints have no such key and
+    load as native. The settings below are read by the tcnn layout only, which uses
+    ``levels``, ``features``, ``log2_table_size``, ``hidden``, ``layers`` and ``out_dim``
+    as tiny-cuda-nn's n_levels, n_features_per_level, log2_hashmap_size, n_neurons,
+    n_hidden_layers and n_output_dims."""
+    grid_type: str = "Hash"
+    """tcnn: ``Hash``, ``Dense`` or ``Tiled`` (tiny-cuda-nn's GridEncoding ``type``)."""
+    base_resolution: int = 16
+    """tcnn: vertices per axis of the coarsest level (tiny-cuda-nn ``base_resolution``)."""
+    per_level_scale: float = 2.0
+    """tcnn: growth factor of the level scale (tiny-cuda-nn ``per_level_scale``)."""
+    interpolation: str = "Linear"
+    """tcnn: ``Linear``, ``Smoothstep`` or ``Nearest``."""
+    hash: str = "CoherentPrime"
+    """tcnn: hash of the hashed levels, ``CoherentPrime``, ``Prime`` or ``ReversedPrime``."""
+    activation: str = "ReLU"
+    """tcnn: activation of the hidden layers (tiny-cuda-nn names, :data:`TCNN_ACTIVATIONS`)."""
+    output_activation: str = "None"
+    """tcnn: activation of the output layer."""
+    network: str = "FullyFusedMLP"
+    """tcnn: the MLP's ``otype`` (both store bias-free row-major [out, in] matrices)."""
+    input_map: str = "unit"
+    """tcnn: ``unit`` (the field's frame is [0, 1]^m) or ``signed`` ((x + 1) / 2 is fed)."""
 
     @staticmethod
     def preset(arch: str, dim: int = 3, **overrides: Any) -> FieldConfig:
@@ -95,9 +135,48 @@ class FieldConfig:
             raise HnfUsageError(f"max_res ({self.max_res}) must be >= min_res ({self.min_res})")
         if not 4 <= self.log2_table_size <= 30:
             raise HnfUsageError(f"log2_table_size must be in 4..30, got {self.log2_table_size}")
+        if self.layout not in LAYOUTS:
+            raise HnfUsageError(f"unknown field layout {self.layout!r}; choose one of {', '.join(LAYOUTS)}")
+        if self.layout == "tcnn":
+            self._validate_tcnn()
         return self
 
+    def _validate_tcnn(self) -> None:
+        for name, allowed in (("grid_type", TCNN_GRID_TYPES), ("interpolation", TCNN_INTERPOLATIONS),
+                              ("hash", TCNN_HASHES), ("activation", TCNN_ACTIVATIONS),
+                              ("output_activation", TCNN_ACTIVATIONS), ("network", TCNN_NETWORKS),
+                              ("input_map", TCNN_INPUT_MAPS)):
+            if getattr(self, name) not in allowed:
+                raise HnfUsageError(f"tcnn setting {name} must be one of {', '.join(allowed)}, "
+                                    f"got {getattr(self, name)!r}")
+        if self.arch == "triplane":
+            raise HnfUsageError("the tcnn layout has no triplane grid; use grid_type Hash, Dense or Tiled")
+        if self.levels > 32:
+            raise HnfUsageError(f"tiny-cuda-nn grids have at most 32 levels, got {self.levels}")
+        if self.features not in (1, 2, 4, 8):
+            raise HnfUsageError(f"tiny-cuda-nn grids have 1, 2, 4 or 8 features per level, got {self.features}")
+        base = self.base_resolution
+        if isinstance(base, bool) or not isinstance(base, int) or not 1 <= base <= SIZE_LIMITS["max_res"]:
+            raise HnfUsageError(f"tcnn setting base_resolution must be an integer in 1..{SIZE_LIMITS['max_res']}, "
+                                f"got {base!r}")
+        scale = self.per_level_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (
+                math.isfinite(scale) and 1.0 <= scale <= 64.0):
+            raise HnfUsageError(f"tcnn setting per_level_scale must be a number in 1..64, got {scale!r}")
+        top = scale ** (self.levels - 1) * base
+        if top > SIZE_LIMITS["max_res"]:
+            raise HnfUsageError(f"tcnn grid's finest level would have {top:.3g} vertices per axis "
+                                f"(over {SIZE_LIMITS['max_res']}); lower per_level_scale or n_levels")
+
     def resolutions(self) -> list[int]:
+        """Grid resolution N_l of each level (tcnn layout: cells per axis, R_l - 1, see
+        :func:`hnf_cli.fields.tcnn.level_scales`); native: """
+        if self.layout == "tcnn":
+            from hnf_cli.fields.tcnn import level_scales
+            return [resolution - 1 for _, resolution in level_scales(self)]
+        return self._native_resolutions()
+
+    def _native_resolutions(self) -> list[int]:
         """Grid resolution N_l of each level: floor(N_min * b^l), b = (N_max/N_min)^(1/(L-1))."""
         if self.arch == "triplane":
             return [self.max_res]
@@ -112,7 +191,13 @@ class FieldConfig:
         return self.features if self.arch == "triplane" else self.levels * self.features
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The config as plain data; a native config leaves out the tcnn settings, so its
+        checkpoints stay readable by hnf versions that predate them."""
+        data = asdict(self)
+        if self.layout == "native":
+            for name in TCNN_KEYS:
+                data.pop(name)
+        return data
 
     @staticmethod
     def from_dict(data: dict[str, Any]) -> FieldConfig:

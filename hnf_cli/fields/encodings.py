@@ -282,6 +282,10 @@ def grid_tables(config: FieldConfig) -> list[tuple[int, bool]]:
     rows when an ngp level has more vertices; triplane: one max_res^2 table per plane.
     Plain Python integers, so a huge config is sized without allocating or overflowing.
     """
+    if config.layout == "tcnn":  # one table in the module, sized per level here
+        from hnf_cli.fields.tcnn import level_tables
+        return [(rows, config.grid_type == "Hash" and rows < r**config.dim)
+                for (_, rows), r in zip(level_tables(config), [n + 1 for n in config.resolutions()])]
     if config.arch == "triplane":
         return [(config.max_res**2, False)] * (3 if config.dim == 3 else 1)
     table_size = 2**config.log2_table_size
@@ -294,7 +298,10 @@ def grid_tables(config: FieldConfig) -> list[tuple[int, bool]]:
 
 
 def build_encoding(config: FieldConfig) -> nn.Module:
-    """The encoding module for ``config.arch``."""
+    """The encoding module for ``config.arch`` (tcnn layout: :class:`~hnf_cli.fields.tcnn.TcnnGrid`)."""
+    if config.layout == "tcnn":
+        from hnf_cli.fields.tcnn import TcnnGrid
+        return TcnnGrid(config)
     if config.arch == "triplane":
         return TriPlane(config)
     return MultiResolutionGrid(config)

@@ -20,6 +20,10 @@ class HybridField(nn.Module):
         super().__init__()
         self.config = config.validated()
         self.encoding = build_encoding(self.config)
+        if self.config.layout == "tcnn":
+            from hnf_cli.fields.tcnn import tcnn_mlp
+            self.mlp = tcnn_mlp(self.config)
+            return
         layers: list[nn.Module] = []
         width = self.config.encoding_width
         for _ in range(self.config.layers):
@@ -52,6 +56,8 @@ class HybridField(nn.Module):
         >>> bool(torch.allclose(grad, ad, atol=1e-6)), value.shape, grad.shape
         (True, torch.Size([5]), torch.Size([5, 3]))
         """
+        if self.config.layout == "tcnn":
+            return self._autograd_value_and_gradient(points)
         z, grad = self.encoding.forward_with_gradient(points)  # (N, C), (N, m, C)
         for layer in self.mlp:
             if isinstance(layer, nn.Linear):
@@ -64,6 +70,21 @@ class HybridField(nn.Module):
         if self.config.out_dim == 1:
             return z.squeeze(-1), grad.squeeze(-1)
         return z, grad.transpose(1, 2)
+
+    def _autograd_value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The tcnn layout's values and gradients by autograd (graph kept when grad is on)."""
+        keep = torch.is_grad_enabled()
+        with torch.enable_grad():
+            x = points.detach().requires_grad_(True) if not points.requires_grad else points
+            value = self(x)
+            rows = value.reshape(len(x), -1)
+            grads = [torch.autograd.grad(rows[:, j].sum(), x, create_graph=keep, retain_graph=True)[0]
+                     for j in range(rows.shape[1])]
+        if not keep:
+            value = value.detach()
+        if self.config.out_dim == 1:
+            return value, grads[0]
+        return value, torch.stack(grads, dim=1)
 
     def grid_parameters(self) -> list[nn.Parameter]:
         return list(self.encoding.parameters())
@@ -81,6 +102,9 @@ def field_memory_bytes(config: FieldConfig) -> int:
     >>> field_memory_bytes(FieldConfig())  # the default hash grid: mostly 16 x 2^19 x 2 floats
     48816748
     """
+    if config.layout == "tcnn":
+        from hnf_cli.fields.tcnn import tcnn_parameter_count
+        return 4 * tcnn_parameter_count(config)
     grid = sum(rows for rows, _ in grid_tables(config)) * config.features
     widths = [config.encoding_width] + [config.hidden] * config.layers + [config.out_dim]
     mlp = sum(fan_in * fan_out + fan_out for fan_in, fan_out in zip(widths[:-1], widths[1:]))
