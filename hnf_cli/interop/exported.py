@@ -43,6 +43,12 @@ class ExternalField(nn.Module):
         self.inner = function  # a module registers (so .to(device) moves it); a callable is kept as is
         self.config = ExternalConfig(dim=dim)
 
+    def train(self, mode: bool = True) -> ExternalField:
+        """Only this wrapper's flag: an exported program refuses ``train()`` / ``eval()``, and
+        the source decides its own mode."""
+        self.training = mode
+        return self
+
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         out = self.inner(points.to(torch.float32))
         if isinstance(out, (tuple, list)):
