@@ -11,14 +11,20 @@ import typer
 from hnf_cli.cli.options import (
     ChunkOpt,
     CompileOpt,
+    ConfigOpt,
     DeviceOpt,
     EvalPointsOpt,
+    FieldArg,
+    FieldOpt,
     ForceOpt,
+    FrameMeshOpt,
+    FrameOpt,
     JsonOpt,
     KOpt,
     QuietOpt,
     SamplerOpt,
     SeedOpt,
+    import_source,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
 from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, SWEPT_NORMAL_METHODS
@@ -33,8 +39,8 @@ SIGMA = POLYFIT.default
 
 @handle_errors
 def evaluate(
-    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint.")],
     mesh: Annotated[Path, typer.Option("--mesh", help="Reference mesh (ground-truth normals and curvature).")],
+    checkpoint: FieldArg = None,
     methods: Annotated[str, typer.Option("--methods", help="Comma-separated normal operators: "
                                          + ", ".join(NORMAL_METHODS) + ".")] = ",".join(NORMAL_METHODS),
     curvature_methods: Annotated[str, typer.Option("--curvature-methods", help="Mean-curvature operators: "
@@ -62,6 +68,10 @@ def evaluate(
     chunk: ChunkOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    config: ConfigOpt = None,
+    frame: FrameOpt = None,
+    frame_from_mesh: FrameMeshOpt = None,
+    field: FieldOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -74,12 +84,14 @@ def evaluate(
     """
     from hnf_cli.jobs.evaluate import evaluate_checkpoint
 
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = evaluate_checkpoint(checkpoint, mesh, methods=methods, curvature_methods=curvature_methods, sigma=sigma,
                                  gad_sigma=gad_sigma, h=h, sfd_h=sfd_h, curvature_sigma=curvature_sigma,
                                  curvature_h=curvature_h, k=k, sampler=sampler, degree=degree,
                                  eval_points=eval_points, surface=surface, mc_resolution=mc_resolution,
                                  fscore_tau=fscore_tau, output=output, chunk=chunk, seed=seed, device=device,
-                                 compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
+                                 compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet),
+                                 source=source)
     if as_json:
         emit_report(result.report, as_json=True, title="")
         return
@@ -111,8 +123,8 @@ def _print_table(result, checkpoint: Path, mesh: Path) -> None:
 
 @handle_errors
 def sweep_sigma(
-    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint.")],
     mesh: Annotated[Path, typer.Option("--mesh", help="Reference mesh (ground truth).")],
+    checkpoint: FieldArg = None,
     target: Annotated[str, typer.Option("--target", help="normals (criterion: mean angle) or curvature "
                                         "(criterion: mean RRE).")] = "normals",
     method: Annotated[str, typer.Option("--method", "-m", help=SWEPT_HELP)] = "polyfit",
@@ -128,6 +140,10 @@ def sweep_sigma(
     chunk: ChunkOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    config: ConfigOpt = None,
+    frame: FrameOpt = None,
+    frame_from_mesh: FrameMeshOpt = None,
+    field: FieldOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -140,9 +156,10 @@ def sweep_sigma(
     """
     from hnf_cli.jobs.evaluate import sweep_sigma as run_sweep
 
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = run_sweep(checkpoint, mesh, target=target, method=method, k=k, sampler=sampler, degree=degree, fine=fine,
                        eval_points=eval_points, output=output, chunk=chunk, seed=seed, device=device,
-                       compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
+                       compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
     if quiet:
         typer.echo(f"{result.best:.6g}")
     elif as_json:

@@ -9,14 +9,20 @@ from typing import Annotated, Optional
 import typer
 
 from hnf_cli.cli.options import (
+    ConfigOpt,
     DeviceOpt,
+    FieldArg,
+    FieldOpt,
     ForceOpt,
+    FrameMeshOpt,
+    FrameOpt,
     JsonOpt,
     QuietOpt,
     ResumeOpt,
     SamplerOpt,
     SaveEveryOpt,
     SeedOpt,
+    import_source,
     parse_floats,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
@@ -25,7 +31,7 @@ from hnf_cli.errors import HnfUsageError
 
 @handle_errors
 def finetune(
-    checkpoint: Annotated[Path, typer.Argument(help="Pre-trained field checkpoint (M).")],
+    checkpoint: FieldArg = None,
     output: Annotated[Path, typer.Option("--output", "-o", help="Fine-tuned checkpoint to write.")]
     = Path("tuned.ckpt"),
     sigma: Annotated[Optional[float], typer.Option("--sigma", help="sigma of the polynomial-fit targets "
@@ -60,6 +66,10 @@ def finetune(
     save_every: SaveEveryOpt = 100,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    config: ConfigOpt = None,
+    frame: FrameOpt = None,
+    frame_from_mesh: FrameMeshOpt = None,
+    field: FieldOpt = None,
     compile_field: Annotated[bool, typer.Option("--compile", help="Evaluate the frozen field M through "
                                                 "torch.compile for the pool, the targets and the judge (about 4x "
                                                 "faster there, after a one-off ~20 s compilation); the "
@@ -79,9 +89,10 @@ def finetune(
         raise HnfUsageError("give --sigma or --sigmas, not both")
     member_sigmas = parse_floats(sigmas, "--sigmas") if sigmas else ((sigma,) if sigma is not None else (1e-2,))
     member_hs = parse_floats(hs, "--hs") if hs else (2 / 128,)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = finetune_field(checkpoint, output, sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
                             lr_final=lr_final, fresh_consistency=fresh_consistency, lam=lam, batch=batch,
                             pool_size=pool_size, k=k, sampler=sampler, mesh=mesh, eval_points=eval_points, plot=plot,
                             resume=resume, save_every=save_every, seed=seed, device=device,
-                            compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
+                            compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
     emit_report(result.report, as_json=as_json, title="hnf finetune")

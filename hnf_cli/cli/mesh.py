@@ -11,8 +11,13 @@ import typer
 from hnf_cli.cli.options import (
     ChunkOpt,
     CompileOpt,
+    ConfigOpt,
     DeviceOpt,
+    FieldArg,
+    FieldOpt,
     ForceOpt,
+    FrameMeshOpt,
+    FrameOpt,
     HOpt,
     JsonOpt,
     KOpt,
@@ -21,6 +26,7 @@ from hnf_cli.cli.options import (
     SamplerOpt,
     SeedOpt,
     SigmaOpt,
+    import_source,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
 from hnf_cli.methods import METHODS
@@ -28,7 +34,7 @@ from hnf_cli.methods import METHODS
 
 @handle_errors
 def mesh(
-    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint written by `hnf train`.")],
+    checkpoint: FieldArg = None,
     output: Annotated[Optional[Path], typer.Option("--output", "-o", help="Mesh file: .ply (binary; normals, "
                                                    "curvature as properties and as `quality`, colours), .obj "
                                                    "(vn), .off or .glb. Default CKPT-mesh.ply.")] = None,
@@ -51,6 +57,10 @@ def mesh(
     max_memory: MemOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    config: ConfigOpt = None,
+    frame: FrameOpt = None,
+    frame_from_mesh: FrameMeshOpt = None,
+    field: FieldOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -67,6 +77,7 @@ def mesh(
                                max_memory_mb=max_memory)
     options = MeshOptions(resolution=resolution, normals=normals, curvature=curvature, snap=snap, color=color,
                           operator=operator)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = mesh_checkpoint(checkpoint, output, options=options, reference=reference, device=device,
-                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
+                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
     emit_report(result.report, as_json=as_json, title="hnf mesh")

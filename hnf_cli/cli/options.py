@@ -45,6 +45,37 @@ MeshOpt = Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh:
 EvalPointsOpt = Annotated[int, typer.Option("--eval-points", help="Ground-truth surface samples (the paper: "
                                             "2^18).")]
 
+FieldArg = Annotated[Optional[Path], typer.Argument(
+    help="The field: an hnf checkpoint, or (imported on the fly, see `hnf import`) an instant-ngp .ingp/.msgpack "
+         "snapshot, a tiny-cuda-nn module state (with --config), an hnf-derivatives checkpoint, a torch.export "
+         ".pt2 or a TorchScript file. Omit it with --field.", show_default=False)]
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="Imported fields: the tiny-cuda-nn JSON config "
+                                                   "(encoding and network blocks) of a module state or "
+                                                   "hnf-derivatives checkpoint.")]
+FrameOpt = Annotated[Optional[str], typer.Option("--frame", help="Imported fields: SCALE,OX,OY,OZ, the field's "
+                                                 "coordinates of a mesh point x are (x - O) * SCALE (default: the "
+                                                 "source's own frame, [0, 1]^3 for instant-ngp).")]
+FrameMeshOpt = Annotated[Optional[Path], typer.Option("--frame-from-mesh", help="Imported fields: the frame "
+                                                      "instant-ngp normalises this mesh into the unit cube with.")]
+FieldOpt = Annotated[Optional[str], typer.Option("--field", help="MODULE:FUNCTION: use the field FUNCTION() "
+                                                 "returns instead of a file. This imports and runs your own "
+                                                 "Python code (the current folder is searched first).")]
+
+
+def import_source(checkpoint: Path | None, config: Path | None, frame: str | None, frame_from_mesh: Path | None,
+                  field: str | None) -> tuple[Path, object]:
+    """The field argument (a label named after the function with --field) and the
+    :class:`~hnf_cli.interop.sources.SourceOptions` of the import options (None if none given)."""
+    from hnf_cli.interop.sources import SourceOptions, parse_frame
+
+    if field is not None and checkpoint is not None:
+        raise HnfUsageError(f"give either a field file ({checkpoint}) or --field {field}, not both")
+    if field is None and checkpoint is None:
+        raise HnfUsageError("missing the field: pass a checkpoint or field file, or --field MODULE:FUNCTION")
+    options = SourceOptions(config=config, frame=parse_frame(frame), frame_from_mesh=frame_from_mesh, field=field)
+    label = checkpoint if checkpoint is not None else Path(str(field).replace(":", "."))
+    return label, (options if options.any else None)
+
 
 class Arch(str, Enum):
     ngp = "ngp"

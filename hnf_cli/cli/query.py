@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -11,8 +10,13 @@ import typer
 from hnf_cli.cli.options import (
     ChunkOpt,
     CompileOpt,
+    ConfigOpt,
     DeviceOpt,
+    FieldArg,
+    FieldOpt,
     ForceOpt,
+    FrameMeshOpt,
+    FrameOpt,
     HOpt,
     JsonOpt,
     KOpt,
@@ -25,13 +29,14 @@ from hnf_cli.cli.options import (
     SamplerOpt,
     SeedOpt,
     SigmaOpt,
+    import_source,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors, stderr
 
 
 @handle_errors
 def normals(
-    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint written by `hnf train`.")],
+    checkpoint: FieldArg = None,
     output: Annotated[Optional[str], typer.Option("--output", "-o", help="Output file: .h5 (points, normals, "
                                                   "sdf), .ply (nx ny nz), .npy, .csv/.xyz, or - for stdout. "
                                                   "Default CKPT-normals.h5.")] = None,
@@ -51,6 +56,10 @@ def normals(
     max_memory: MemOpt = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    config: ConfigOpt = None,
+    frame: FrameOpt = None,
+    frame_from_mesh: FrameMeshOpt = None,
+    field: FieldOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -65,14 +74,15 @@ def normals(
 
     options = OperatorOptions(method=method, sigma=sigma, h=h, k=k, sampler=sampler, degree=degree, samples=samples,
                               seed=seed, chunk=chunk, max_memory_mb=max_memory)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = query_normals(checkpoint, output, options=options, points=points, n=n, mesh=mesh, device=device,
-                           compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
+                           compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
     _print_report(result, "normals", as_json)
 
 
 @handle_errors
 def curvature(
-    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint written by `hnf train`.")],
+    checkpoint: FieldArg = None,
     output: Annotated[Optional[str], typer.Option("--output", "-o", help="Output file: .h5, .ply (value as a "
                                                   "vertex scalar and colour), .npy, .csv/.xyz, or -. Default "
                                                   "CKPT-curvature.h5.")] = None,
@@ -92,6 +102,10 @@ def curvature(
     no_color: Annotated[bool, typer.Option("--no-color", help="PLY: no colour map of the value.")] = False,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    config: ConfigOpt = None,
+    frame: FrameOpt = None,
+    frame_from_mesh: FrameMeshOpt = None,
+    field: FieldOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -107,9 +121,10 @@ def curvature(
 
     options = OperatorOptions(method=method, sigma=sigma, h=h, k=k, sampler=sampler, seed=seed, chunk=chunk,
                               max_memory_mb=max_memory)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = query_curvature(checkpoint, output, quantity=quantity, options=options, points=points, n=n, mesh=mesh,
                              device=device, compile_field=compile_field, force=force, colormap=not no_color,
-                             reporter=ConsoleReporter(quiet))
+                             reporter=ConsoleReporter(quiet), source=source)
     _print_report(result, "curvature", as_json)
 
 

@@ -8,7 +8,22 @@ from typing import Annotated, Optional
 
 import typer
 
-from hnf_cli.cli.options import CompileOpt, DeviceOpt, ForceOpt, JsonOpt, KOpt, QuietOpt, SamplerOpt, SeedOpt
+from hnf_cli.cli.options import (
+    CompileOpt,
+    ConfigOpt,
+    DeviceOpt,
+    FieldArg,
+    FieldOpt,
+    ForceOpt,
+    FrameMeshOpt,
+    FrameOpt,
+    JsonOpt,
+    KOpt,
+    QuietOpt,
+    SamplerOpt,
+    SeedOpt,
+    import_source,
+)
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
 from hnf_cli.methods import METHODS, NORMAL_METHODS
 
@@ -17,7 +32,7 @@ POLYFIT, GAD, FD, SFD = (METHODS[name] for name in ("polyfit", "gad", "fd", "sfd
 
 @handle_errors
 def render(
-    checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint written by `hnf train`.")],
+    checkpoint: FieldArg = None,
     output: Annotated[Optional[Path], typer.Option("--output", "-o", help="PNG to write (default "
                                                    "CKPT-render.png).")] = None,
     methods: Annotated[str, typer.Option("--methods", help="Comma-separated normal operators, one panel each: "
@@ -56,6 +71,10 @@ def render(
     = None,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
+    config: ConfigOpt = None,
+    frame: FrameOpt = None,
+    frame_from_mesh: FrameMeshOpt = None,
+    field: FieldOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -67,10 +86,11 @@ def render(
     """
     from hnf_cli.jobs.render import render_field
 
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = render_field(checkpoint, output, methods=methods, shade_mode=shade_mode, azimuth=azimuth,
                           elevation=elevation, distance=distance, fov=fov, resolution=resolution, up=up,
                           reference=reference, error_max=error_max, background=background, sigma=sigma,
                           gad_sigma=gad_sigma, h=h, sfd_h=sfd_h, k=k, sampler=sampler, degree=degree, chunk=chunk,
                           seed=seed, device=device, compile_field=compile_field, force=force,
-                          reporter=ConsoleReporter(quiet))
+                          reporter=ConsoleReporter(quiet), source=source)
     emit_report(result.report, as_json=as_json, title="hnf render")

@@ -30,6 +30,9 @@ def train(
     shape: Annotated[Optional[Shape], typer.Option("--shape", help="Train on an exact analytic SDF instead "
                                                    "of a mesh.")] = None,
     arch: Annotated[Arch, typer.Option("--arch", help="Feature grid type.")] = Arch.ngp,
+    layout: Annotated[str, typer.Option("--layout", help="native (hnf's grids, biased MLP) or tcnn "
+                                        "(tiny-cuda-nn's grid and bias-free MLP, for `hnf export --format "
+                                        "tcnn`; ngp and dense only).")] = "native",
     dim: Annotated[int, typer.Option("--dim", help="Input dimension (2 only with --shape sphere).")] = 3,
     steps: Annotated[int, typer.Option("--steps", help="Optimisation steps.")] = 1000,
     batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 2**14,
@@ -77,5 +80,5 @@ def train(
                          log2_table_size=log2_table_size, eikonal=eikonal, fd_eikonal=fd_eikonal, fd_h=fd_h,
                          reg_from_step=reg_from_step, reg_lambda=reg_lambda, reg_sigma=reg_sigma, resume=resume,
                          save_every=save_every, seed=seed, device=device, compile_steps=compile_steps, force=force,
-                         reporter=ConsoleReporter(quiet))
+                         reporter=ConsoleReporter(quiet), layout=layout)
     emit_report(result.report, as_json=as_json, title="hnf train")

@@ -197,6 +197,28 @@ class TcnnActivation(nn.Module):
         return self.name
 
 
+def tcnn_from_native(native: FieldConfig) -> FieldConfig:
+    """The tcnn-layout twin of a native ngp / dense config, as ``hnf train --layout tcnn`` builds
+    it: same levels, features, table size and MLP, ``base_resolution = min_res`` and
+    ``per_level_scale = (max_res / min_res)^(1 / (levels - 1))``, fed (x + 1) / 2 of points in
+    [-1, 1]^m, so that sigma and h keep their meaning.
+
+    >>> tcnn_from_native(FieldConfig.preset("ngp")).per_level_scale  # instant-ngp's 16 levels to 2048
+    1.3819128799677173
+    """
+    if native.arch == "triplane":
+        from hnf_cli.errors import HnfUsageError
+
+        raise HnfUsageError("the tcnn layout has hash and dense grids only; use --arch ngp or dense with "
+                            "--layout tcnn")
+    step = (native.max_res / native.min_res) ** (1.0 / (native.levels - 1)) if native.levels > 1 else 1.0
+    return FieldConfig(layout="tcnn", arch=native.arch, dim=native.dim, out_dim=native.out_dim,
+                       levels=native.levels, features=native.features, log2_table_size=native.log2_table_size,
+                       base_resolution=native.min_res, per_level_scale=step,
+                       grid_type="Hash" if native.arch == "ngp" else "Dense", hidden=native.hidden,
+                       layers=native.layers, input_map="signed").validated()
+
+
 def tcnn_mlp(config: FieldConfig) -> nn.Sequential:
     """tiny-cuda-nn's MLP without padding: bias-free ``nn.Linear`` layers (weight [out, in],
     row-major as tiny-cuda-nn stores them) input -> hidden^layers -> output, each followed by

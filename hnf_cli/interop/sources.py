@@ -116,15 +116,14 @@ def load_source(path: str | Path | None, device: str | torch.device = "cpu", *,
                 options: SourceOptions | None = None, max_memory_mb: float | None = None) -> Checkpoint:
     """Load any field source as a :class:`Checkpoint` (see the module doc).
 
-    ``path`` may be None only with ``options.field``. Native checkpoints refuse the import
-    options (they carry their own frame and config).
+    With ``options.field``, ``path`` is only the label the command names its outputs by
+    (None is fine). Native checkpoints refuse the import options (they carry their own
+    frame and config).
     """
     options = options or SourceOptions()
     if options.field is not None:
         from hnf_cli.interop.exported import read_python_field
 
-        if path is not None:
-            raise HnfUsageError("give either a field file or --field MODULE:FUNCTION, not both")
         ckpt = Checkpoint(field=read_python_field(options.field), center=[0.0] * 3, scale=1.0,
                           source={"kind": "import", "format": "python", "callable": options.field})
         return _finish(ckpt, None, "python", options, device)

@@ -9,6 +9,8 @@ the work, writes its files and returns a report object (a dataclass).
 - :func:`sweep_sigma` (``hnf sweep-sigma``) -> :class:`~hnf_cli.jobs.evaluate.SweepReport`
 - :func:`render_field` (``hnf render``) -> :class:`~hnf_cli.jobs.render.RenderReport`
 - :func:`mesh_checkpoint` (``hnf mesh``) -> :class:`~hnf_cli.jobs.mesh.MeshReport`
+- :func:`import_field`, :func:`export_field` (``hnf import``, ``hnf export``)
+  -> :class:`~hnf_cli.jobs.interop.ImportReport`, :class:`~hnf_cli.jobs.interop.ExportReport`
 
 Errors are :class:`~hnf_cli.errors.HnfError` subclasses (:class:`ValueError` for bad
 arguments, :class:`FileNotFoundError` for missing inputs). Progress goes to a
@@ -27,6 +29,7 @@ _WHERE = {
     "SweepReport": "evaluate",
     "render_field": "render", "RenderReport": "render",
     "mesh_checkpoint": "mesh", "MeshReport": "mesh", "MeshOptions": "mesh",
+    "import_field": "interop", "ImportReport": "interop", "export_field": "interop", "ExportReport": "interop",
     "Reporter": "common",
 }
 

@@ -186,10 +186,12 @@ def load_truth(ckpt: Any, mesh: Path, n_points: int, seed: int, device: Any, rep
 
 def prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], force: bool, device: str,
                      eval_points: int, seed: int, reporter: Reporter, show_status: bool,
-                     compile_field: bool | None = None, evaluations: int = 0) -> tuple[Any, Any, Any]:
+                     compile_field: bool | None = None, evaluations: int = 0,
+                     source: Any = None) -> tuple[Any, Any, Any]:
     """Checks and loading shared by evaluate and sweep-sigma: (checkpoint, truth, device);
-    ``evaluations`` is the job's rough count of field evaluations (for the automatic --compile)."""
-    from hnf_cli.fields.checkpoint import load_checkpoint
+    ``evaluations`` is the job's rough count of field evaluations (for the automatic --compile);
+    ``source`` the :class:`~hnf_cli.interop.sources.SourceOptions` of an imported field."""
+    from hnf_cli.interop.sources import load_source
     from hnf_cli.io.atomic import check_output_path
 
     for path in outputs:
@@ -197,7 +199,7 @@ def prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], fo
     if not mesh.exists():
         raise HnfFileNotFoundError(f"mesh {mesh} does not exist; check the path")
     torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, torch_device)
+    ckpt = load_source(checkpoint, torch_device, options=source)
     ckpt.field = maybe_compiled(ckpt.field, compile_field, evaluations)
     truth = load_truth(ckpt, mesh, eval_points, seed, torch_device, reporter, show_status)
     return ckpt, truth, torch_device

@@ -54,7 +54,7 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
                         degree: int = 1, eval_points: int = 2**18, surface: bool = True, mc_resolution: int = 256,
                         fscore_tau: float = 0.005, output: Path | None = None, chunk: int | None = None,
                         seed: int = 0, device: str = "cpu", compile_field: bool | None = None, force: bool = False,
-                        reporter: Reporter = SILENT) -> EvaluationReport:
+                        reporter: Reporter = SILENT, source: Any = None) -> EvaluationReport:
     """Accuracy of each normal (and mean-curvature) operator against ``mesh``'s ground truth, with timings.
 
     Lengths are in the field's normalised frame. Writes the JSON report to ``output``
@@ -89,7 +89,8 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
     started = time.perf_counter()
     n_tasks = len(method_list) + len(curv_list)
     ckpt, truth, torch_device = prepare_mesh_job(checkpoint, mesh, (out, md_path), force, device, eval_points,
-                                                 seed, reporter, True, compile_field, eval_points * k * n_tasks)
+                                                 seed, reporter, True, compile_field, eval_points * k * n_tasks,
+                                                 source=source)
     settings = MethodSettings(polyfit_sigma=sigma, gad_sigma=gad_sigma, fd_h=h, sfd_h=sfd_h,
                               curvature_sigma=curvature_sigma, curvature_h=curvature_h, k=k, sampler=sampler,
                               degree=degree, seed=seed, chunk=chunk)
@@ -150,7 +151,8 @@ class SweepReport:
 def sweep_sigma(checkpoint: str | Path, mesh: str | Path, *, target: str = "normals", method: str = "polyfit",
                 k: int = 256, sampler: str = "iid", degree: int = 1, fine: int = 20, eval_points: int = 8192,
                 output: Path | None = None, chunk: int | None = None, seed: int = 0, device: str = "cpu",
-                compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT) -> SweepReport:
+                compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT,
+                source: Any = None) -> SweepReport:
     """Telescopic search of an operator's sigma (or FD's h) against ``mesh``'s ground truth.
 
     Writes the curve as JSON to ``output`` (default CKPT-sweep-TARGET-METHOD.json) and a PNG
@@ -181,7 +183,7 @@ def sweep_sigma(checkpoint: str | Path, mesh: str | Path, *, target: str = "norm
     # the telescopic search evaluates about a dozen candidate lengths
     per_point = k if method in ("polyfit", "gad") else 6
     ckpt, truth, _ = prepare_mesh_job(checkpoint, mesh, (out, png), force, device, eval_points, seed, reporter,
-                                      False, compile_field, 12 * eval_points * per_point)
+                                      False, compile_field, 12 * eval_points * per_point, source=source)
     settings = MethodSettings(k=k, sampler=sampler, degree=degree, seed=seed, chunk=chunk)
     criterion = "ang_deg" if target == "normals" else "rre_mean"
     evaluate_one = evaluate_normals if target == "normals" else evaluate_curvature

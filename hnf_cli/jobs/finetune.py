@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hnf_cli.errors import HnfUsageError
 from hnf_cli.jobs.common import (
     SILENT,
     Reporter,
@@ -37,7 +38,8 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
                    batch: int = 4096, pool_size: int = 2**18, k: int = 64, sampler: str = "shared",
                    mesh: Path | None = None, eval_points: int = 8192, plot: Path | None = None,
                    resume: bool = False, save_every: int = 100, seed: int = 0, device: str = "cpu",
-                   compile_field: bool = False, force: bool = False, reporter: Reporter = SILENT) -> FinetuneReport:
+                   compile_field: bool = False, force: bool = False, reporter: Reporter = SILENT,
+                   source: Any = None) -> FinetuneReport:
     """Fine-tune the field of ``checkpoint`` (M) with loss |F - M|^2 + lam ||grad_AD F - grad_hat M||^2.
 
     One ensemble member per sigma (``target="polyfit"``) or FD step h (``"fd"``), lengths in
@@ -45,7 +47,8 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     (else by agreement with M's polynomial-fit normals). ``plot`` writes each member's error
     against wall time as a PNG.
     """
-    from hnf_cli.fields.checkpoint import load_checkpoint, save_checkpoint
+    from hnf_cli.fields.checkpoint import save_checkpoint
+    from hnf_cli.interop.sources import load_source
     from hnf_cli.io.atomic import check_output_path
     from hnf_cli.training.finetune import FinetuneConfig, finetune, finetuned_checkpoint, plot_accuracy_vs_time
 
@@ -59,7 +62,11 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     if plot is not None:
         check_output_path(plot, force)
     torch_device = resolve_device(device)
-    parent = load_checkpoint(checkpoint, torch_device)
+    parent = load_source(checkpoint, torch_device, options=source)
+    if parent.config.layout == "external":
+        raise HnfUsageError(f"hnf finetune needs a grid field (an hnf checkpoint, an instant-ngp snapshot or "
+                            f"tiny-cuda-nn weights); {checkpoint} is a {parent.source.get('format')} field without "
+                            "weights hnf can train")
     state = resume_state_path(output, resume, save_every, reporter)
     settings = {"parent_sha256": parent.sha256, "mesh": None if mesh is None else str(mesh),
                 "eval_points": eval_points, "device": str(torch_device)}

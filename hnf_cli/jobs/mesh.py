@@ -122,7 +122,7 @@ def check_mesh_options(options: MeshOptions, budget_bytes: int | None = None) ->
 def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
                     options: MeshOptions = MeshOptions(), reference: str | Path | None = None,
                     device: str = "cpu", compile_field: bool | None = None, force: bool = False,
-                    reporter: Reporter = SILENT) -> MeshReport:
+                    reporter: Reporter = SILENT, source: Any = None) -> MeshReport:
     """Extract a checkpoint's surface with per-vertex normals (and curvature) into a mesh file.
 
     ``output`` ends in .ply, .obj, .off or .glb (default ``CKPT-mesh.ply``); the report goes
@@ -139,8 +139,8 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
     import trimesh
 
     from hnf_cli.evaluation.ground_truth import vertex_normals
-    from hnf_cli.fields.checkpoint import load_checkpoint
     from hnf_cli.geometry.extraction import extract_surface, snap_to_surface
+    from hnf_cli.interop.sources import load_source
     from hnf_cli.io.atomic import check_output_path
     from hnf_cli.io.limits import memory_budget_bytes
     from hnf_cli.io.mesh_files import check_mesh_output, write_mesh
@@ -156,7 +156,7 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
     check_output_path(output, force)
     check_output_path(report_path, force)
     torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, torch_device, max_memory_mb=options.operator.max_memory_mb)
+    ckpt = load_source(checkpoint, torch_device, options=source, max_memory_mb=options.operator.max_memory_mb)
     if ckpt.config.dim != 3:
         raise HnfUsageError(f"hnf mesh needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
     plain_field = ckpt.field

@@ -45,17 +45,18 @@ class QueryReport:
 
 def query_normals(checkpoint: str | Path, output: str | None = None, *, options: Any = None,
                   points: str | None = None, n: int = 4096, mesh: Path | None = None, device: str = "cpu",
-                  compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT) -> QueryReport:
+                  compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT,
+                  source: Any = None) -> QueryReport:
     """Normals of a checkpoint's field at ``points`` (a file, mesh frame) or ``n`` points on its zero
     level set, by ``options`` (:class:`~hnf_cli.query.OperatorOptions`; lengths in the normalised frame)."""
     return _query("normals", Path(checkpoint), output, points, n, options, None, device, force, reporter,
-                  mesh=mesh, compile_field=compile_field)
+                  mesh=mesh, compile_field=compile_field, source=source)
 
 
 def query_curvature(checkpoint: str | Path, output: str | None = None, *, quantity: str = "mean",
                     options: Any = None, points: str | None = None, n: int = 4096, mesh: Path | None = None,
                     device: str = "cpu", compile_field: bool | None = None, force: bool = False,
-                    colormap: bool = True, reporter: Reporter = SILENT) -> QueryReport:
+                    colormap: bool = True, reporter: Reporter = SILENT, source: Any = None) -> QueryReport:
     """Curvature ``quantity`` (mean, gaussian, laplacian, principal, hessian) of a checkpoint's field,
     in the source frame's units, at the points :func:`query_normals` would use."""
     return _query("curvature", Path(checkpoint), output, points, n, options, quantity, device, force, reporter,
@@ -64,10 +65,10 @@ def query_curvature(checkpoint: str | Path, output: str | None = None, *, quanti
 
 def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, n: int, opts: Any,
            quantity: str | None, device: str, force: bool, reporter: Reporter, colormap: bool = True,
-           mesh: Path | None = None, compile_field: bool | None = None) -> QueryReport:
+           mesh: Path | None = None, compile_field: bool | None = None, source: Any = None) -> QueryReport:
     """Shared body of `normals` and `curvature`: points, operator, frames, files, report."""
     from hnf_cli import __version__
-    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.interop.sources import load_source
     from hnf_cli.io.atomic import check_output_path
     from hnf_cli.io.outputs import write_json_report, write_output
     from hnf_cli.query import (
@@ -98,7 +99,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         check_output_path(out, force)
         check_output_path(report_path, force)
     torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, torch_device, max_memory_mb=opts.max_memory_mb)
+    ckpt = load_source(checkpoint, torch_device, options=source, max_memory_mb=opts.max_memory_mb)
     started = time.perf_counter()
     if points is not None:  # read first: the number of points decides the automatic --compile
         pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)

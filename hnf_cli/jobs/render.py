@@ -78,7 +78,7 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
                  gad_sigma: float = METHODS["gad"].default, h: float = METHODS["fd"].default,
                  sfd_h: float = METHODS["sfd"].default, k: int = 256, sampler: str = "iid", degree: int = 1,
                  chunk: int | None = None, seed: int = 0, device: str = "cpu", compile_field: bool | None = None,
-                 force: bool = False, reporter: Reporter = SILENT) -> RenderReport:
+                 force: bool = False, reporter: Reporter = SILENT, source: Any = None) -> RenderReport:
     """Render a checkpoint's field shaded with each method's normals, side by side, to a PNG.
 
     The camera orbits the surface in the mesh frame (angles in degrees, ``distance`` in mesh
@@ -88,7 +88,7 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
 
     from hnf_cli import rendering as R
     from hnf_cli.evaluation.evaluate import MethodSettings, settings_dict
-    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.interop.sources import load_source
     from hnf_cli.io.atomic import atomic_output, check_output_path
     from hnf_cli.io.encode import to_jsonable
     from hnf_cli.methods import METHODS, check_degree, check_fit_k, check_length, parse_methods
@@ -126,7 +126,7 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
 
     started = time.perf_counter()
     torch_device = resolve_device(device)
-    ckpt = load_checkpoint(checkpoint, torch_device)
+    ckpt = load_source(checkpoint, torch_device, options=source)
     if ckpt.config.dim != 3:
         raise HnfUsageError(f"hnf render needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
     # about a quarter of the pixels show the surface; the fit takes k evaluations at each

@@ -38,11 +38,14 @@ def train_field(mesh: str | Path | None = None, output: str | Path = "field.ckpt
                 eikonal: float = 0.0, fd_eikonal: float = 0.0, fd_h: float = 2 / 256,
                 reg_from_step: int | None = None, reg_lambda: float = 1.0, reg_sigma: float = 1e-2,
                 resume: bool = False, save_every: int = 200, seed: int = 0, device: str = "cpu",
-                compile_steps: bool = False, force: bool = False, reporter: Reporter = SILENT) -> TrainReport:
+                compile_steps: bool = False, force: bool = False, reporter: Reporter = SILENT,
+                layout: str = "native") -> TrainReport:
     """Fit a field to ``mesh`` (a watertight triangle mesh) or the analytic ``shape`` and save it.
 
     Lengths (``fd_h``, ``reg_sigma``) are in the normalised frame [-1, 1]^dim. ``resume``
-    continues from OUTPUT.resume, written every ``save_every`` steps (0: never).
+    continues from OUTPUT.resume, written every ``save_every`` steps (0: never). ``layout``
+    ``tcnn`` trains tiny-cuda-nn's grid and bias-free MLP instead (:func:`~hnf_cli.fields.tcnn.tcnn_from_native`),
+    which ``hnf export --format tcnn`` hands back to tiny-cuda-nn / instant-ngp.
     """
     import torch
 
@@ -61,6 +64,12 @@ def train_field(mesh: str | Path | None = None, output: str | Path = "field.ckpt
                          reg_lambda=reg_lambda, reg_sigma=reg_sigma).validated()
     overrides = {} if log2_table_size is None else {"log2_table_size": log2_table_size}
     field_config = FieldConfig.preset(arch, dim=dim, **overrides)
+    if layout == "tcnn":
+        from hnf_cli.fields.tcnn import tcnn_from_native
+
+        field_config = tcnn_from_native(field_config)
+    elif layout != "native":
+        raise HnfUsageError(f"unknown --layout {layout!r}; choose native or tcnn")
     _check_training_memory(field_config)
     torch_device = resolve_device(device)
     state = resume_state_path(output, resume, save_every, reporter)
