@@ -6,11 +6,13 @@ JSON config, ``hnf-derivatives`` checkpoints, ``torch.export`` ``.pt2``, TorchSc
 ``--field module:function``) becomes a :class:`~hnf_cli.fields.checkpoint.Checkpoint`
 whose ``source`` and ``parent`` record the format, path and sha256.
 
-Frames: an imported field's frame is the source's own ([0, 1]^3 for instant-ngp and
-tiny-cuda-nn encodings fed x); ``--frame SCALE,OX,OY,OZ`` declares field coordinates
-``u = (x - O) * SCALE`` of mesh points x (hnf's own normalisation, ``center`` O and ``scale``
-SCALE), and ``--frame-from-mesh MESH`` computes instant-ngp's unit-cube normalisation of
-MESH (its bounding box inflated by 0.5 % of its diagonal, scaled by the longest side).
+Frames: without a frame option, points are in the source's own coordinates u ([0, 1]^3 for
+instant-ngp and tiny-cuda-nn encodings fed x); ``--frame SCALE,OX,OY,OZ`` declares
+``u = (x - O) * SCALE`` for mesh points x, and ``--frame-from-mesh MESH`` computes
+instant-ngp's unit-cube normalisation of MESH (its bounding box inflated by 0.5 % of its
+diagonal, scaled by the longest side). A field on [0, 1]^3 is then placed on hnf's
+normalised cube [-1, 1]^3 (:func:`to_signed_cube`), so that sigma, h, meshing and rendering
+mean what they mean for native fields: lengths in [-1, 1] units are twice the [0, 1] ones.
 """
 
 from __future__ import annotations
@@ -134,7 +136,10 @@ def load_source(path: str | Path | None, device: str | torch.device = "cpu", *,
         return load_checkpoint(path, device, max_memory_mb=max_memory_mb)  # its messages say what is wrong
     fmt = detect_format(path)
     if fmt == "torch.save":
-        data = _torch_dict(path, max_memory_mb)
+        try:
+            data = _torch_dict(path, max_memory_mb)
+        except HnfError:  # unreadable or unsafe: say it as for a checkpoint (what most such files are)
+            return load_checkpoint(path, device, max_memory_mb=max_memory_mb)
         if isinstance(data, dict) and data.get("format") == "hnf-field":
             fmt = "hnf"
         elif isinstance(data, dict) and "net" in data:
@@ -142,8 +147,9 @@ def load_source(path: str | Path | None, device: str | torch.device = "cpu", *,
         elif isinstance(data, dict) and any(k == "params" or str(k).endswith(".params") for k in data):
             fmt = "tcnn-state"
         else:
-            raise HnfError(f"{path} is a torch file but no field hnf reads (not an hnf checkpoint, a tiny-cuda-nn "
-                           "module state with 'params', or an hnf-derivatives checkpoint with 'net')")
+            raise HnfError(f"{path} is not an hnf field checkpoint (format tag missing) nor a field hnf imports "
+                           "(a tiny-cuda-nn state with 'params', an hnf-derivatives checkpoint with 'net'); was it "
+                           "written by `hnf train`?")
     if fmt == "hnf":
         if options.any:
             raise HnfUsageError(f"{path} is an hnf checkpoint; it carries its own config and frame, so --config, "
@@ -170,6 +176,37 @@ def _read(fmt: str, path: Path, data: Any, options: SourceOptions, max_memory_mb
     return torch_state.read_authors_checkpoint(data, path, config, max_memory_mb)
 
 
+def to_signed_cube(ckpt: Checkpoint) -> Checkpoint:
+    """Re-express a tcnn field on [0, 1]^m (``input_map="unit"``) on [-1, 1]^m.
+
+    x_n = 2u - 1 is fed as (x_n + 1) / 2 = u (``input_map="signed"``), the output matrix is
+    doubled so that distances are in [-1, 1] units (exact in floating point), and the frame
+    u = (x - O) S becomes x_n = (x - (O + 1 / (2S))) 2S. Values at mesh points are unchanged
+    (to the rounding of the coordinate change, below 1e-7 of the cube). Needs output
+    activation None, as every SDF network has.
+    """
+    from dataclasses import replace
+
+    from hnf_cli.fields.field import HybridField
+
+    config = ckpt.field.config
+    if getattr(config, "layout", None) != "tcnn" or config.input_map != "unit":
+        return ckpt
+    if config.output_activation != "None":
+        raise HnfError(f"this tiny-cuda-nn field's output activation is {config.output_activation}; hnf reads "
+                       "signed distance fields, whose output activation is None")
+    field = HybridField(replace(config, input_map="signed"))
+    state = {k: v.detach().clone() for k, v in ckpt.field.state_dict().items()}
+    last = max((k for k in state if k.startswith("mlp.")), key=lambda k: int(k.split(".")[1]))
+    state[last] = state[last] * 2.0
+    field.load_state_dict(state)
+    ckpt.field = field.eval()
+    ckpt.center = [c + 0.5 / ckpt.scale for c in ckpt.center]
+    ckpt.scale = 2.0 * ckpt.scale
+    ckpt.source = {**ckpt.source, "domain": "[0, 1]^3 of the source, placed on [-1, 1]^3"}
+    return ckpt
+
+
 def _finish(ckpt: Checkpoint, path: Path | None, fmt: str, options: SourceOptions,
             device: str | torch.device) -> Checkpoint:
     """Apply the frame options, record where the field came from, move it to ``device``."""
@@ -183,6 +220,7 @@ def _finish(ckpt: Checkpoint, path: Path | None, fmt: str, options: SourceOption
         ckpt.center, ckpt.scale = instant_ngp_frame(np.asarray(load_mesh(options.frame_from_mesh).vertices))
     if len(ckpt.center) != ckpt.config.dim:
         raise HnfUsageError(f"the frame has {len(ckpt.center)} offsets but the field is {ckpt.config.dim}D")
+    ckpt = to_signed_cube(ckpt)
     sha = file_sha256(path) if path is not None else None
     origin = {"format": fmt, "path": None if path is None else str(path), "sha256": sha}
     ckpt.source = {**ckpt.source, **origin}
