@@ -26,6 +26,7 @@ nav:
   - Commands: commands.md
   - Python API: python-api.md
   - File formats and frames: formats-and-frames.md
+  - Fields from other frameworks: interop.md
   - Reproducing the paper: reproducing-the-paper.md
   - Benchmarks: benchmarks.md
   - Applications: applications.md

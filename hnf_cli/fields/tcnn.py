@@ -88,24 +88,43 @@ def mul_u32(values: torch.Tensor, factor: int) -> torch.Tensor:
     return (values * low + (((values * high) & 0xFFFF) << 16)) & MASK32
 
 
-def level_rows(corner: torch.Tensor, resolution: int, rows: int, config: FieldConfig) -> torch.Tensor:
-    """Row (within the level) of each grid vertex ``corner`` (..., m), int64 in [0, 2^32).
+def corner_rows(grid: torch.Tensor, resolution: int, rows: int, config: FieldConfig) -> torch.Tensor:
+    """Rows (within the level) of the 2^m corners of each point's cell, (N, 2^m) int64.
 
-    The dense index sums ``c_i * R^i`` while the stride does not exceed the table (uint32),
-    hashed levels of a Hash grid XOR ``c_i * pi_i``; either is taken modulo the rows.
+    ``grid`` (N, m) holds the lower corners as uint32 values in int64; corner c takes
+    ``grid_i + bit_i(c)`` on axis i. The dense index sums ``c_i * R^i`` (uint32) over the
+    axes whose stride does not exceed the table; hashed levels of a Hash grid (table
+    smaller than the grid) XOR ``c_i * pi_i``; either is taken modulo the rows. Each axis's
+    two products are computed once and combined over the corners.
     """
-    stride, index = 1, torch.zeros(corner.shape[:-1], dtype=torch.int64, device=corner.device)
-    for axis in range(corner.shape[-1]):
+    n, dim = grid.shape
+    both = torch.stack([grid, (grid + 1) & MASK32], dim=-1)  # (N, m, 2)
+    strides, stride = [], 1
+    for _ in range(dim):
         if stride > rows:
             break
-        index = (index + mul_u32(corner[..., axis], stride)) & MASK32
+        strides.append(stride)
         stride = (stride * resolution) & MASK32
-    if config.grid_type == "Hash" and rows < stride:
-        factors = HASH_FACTORS[config.hash]
-        index = mul_u32(corner[..., 0], factors[0])
-        for axis in range(1, corner.shape[-1]):
-            index = index ^ mul_u32(corner[..., axis], factors[axis])
-    return index % rows
+    hashed = config.grid_type == "Hash" and rows < stride
+    factors = HASH_FACTORS[config.hash] if hashed else strides + [0] * (dim - len(strides))
+    terms = [mul_u32(both[:, axis], factors[axis]) for axis in range(dim)]  # each (N, 2)
+    out = terms[0]
+    for axis in range(1, dim):  # [bit of this axis, corners so far] -> corner number bit * 2^axis + previous
+        a, b = out.unsqueeze(1), terms[axis].unsqueeze(-1)
+        out = (a ^ b if hashed else a + b).reshape(n, -1)
+    return (out & MASK32) % rows
+
+
+def corner_weights(t: torch.Tensor) -> torch.Tensor:
+    """Interpolation weights (N, 2^m) of the corners from the per-axis weights ``t`` (N, m),
+    each the product of its axis factors (1 - t_i or t_i) in axis order, as tiny-cuda-nn
+    multiplies them."""
+    n, dim = t.shape
+    factors = torch.stack([1.0 - t, t], dim=-1)
+    out = factors[:, 0]
+    for axis in range(1, dim):
+        out = (out.unsqueeze(1) * factors[:, axis].unsqueeze(-1)).reshape(n, -1)
+    return out
 
 
 class TcnnGrid(nn.Module):
@@ -123,40 +142,38 @@ class TcnnGrid(nn.Module):
         self.tables = level_tables(config)
         total = sum(rows for _, rows in self.tables)
         self.params = nn.Parameter(torch.empty(total, config.features).uniform_(-1e-4, 1e-4))
-        corners = [[(c >> axis) & 1 for axis in range(config.dim)] for c in range(2**config.dim)]
-        self.register_buffer("corner_bits", torch.tensor(corners, dtype=torch.int64), persistent=False)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         x = points.to(torch.float32)
         if self.config.input_map == "signed":
             x = (x + 1.0) * 0.5
-        feats = [self._level(x, scale, resolution, offset, rows)
+        parts = [self._level(x, scale, resolution, offset, rows)
                  for (scale, resolution), (offset, rows) in zip(self.scales, self.tables)]
-        return torch.cat(feats, dim=-1)
+        index = torch.stack([i for i, _ in parts], dim=1)  # (N, L, 2^m) rows of the one table
+        # one gather for all levels: its backward scatters into one zero table, not one per level
+        values = GatherRows.apply(self.params, index)  # (N, L, 2^m, F)
+        if self.config.interpolation == "Nearest":
+            return values[:, :, 0].reshape(len(x), -1)
+        weights = torch.stack([w for _, w in parts], dim=1).unsqueeze(-1)  # (N, L, 2^m, 1)
+        out = weights[:, :, 0] * values[:, :, 0]
+        for c in range(1, values.shape[2]):  # summed corner by corner, in tiny-cuda-nn's order
+            out = out + weights[:, :, c] * values[:, :, c]
+        return out.reshape(len(x), -1)  # channel l * F + f
 
-    def _level(self, x: torch.Tensor, scale: float, resolution: int, offset: int, rows: int) -> torch.Tensor:
+    def _level(self, x: torch.Tensor, scale: float, resolution: int, offset: int,
+               rows: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Table rows (N, 2^m) of a level's corners and their weights (N, 2^m)."""
         # one rounding of scale * x + 0.5 (CUDA contracts it to a fused multiply-add)
         pos = (x.to(torch.float64) * scale + 0.5).to(torch.float32)
         floor = torch.floor(pos).detach()
         t = pos - floor
         grid = floor.to(torch.int64) & MASK32  # (uint32)(int)floor
+        index = corner_rows(grid, resolution, rows, self.config) + offset
         if self.config.interpolation == "Nearest":
-            index = level_rows(grid, resolution, rows, self.config) + offset
-            return GatherRows.apply(self.params, index)
+            return index, None
         if self.config.interpolation == "Smoothstep":
             t = t * t * (3.0 - 2.0 * t)
-        corners = (grid.unsqueeze(1) + self.corner_bits) & MASK32  # (N, 2^m, m)
-        index = level_rows(corners, resolution, rows, self.config) + offset
-        values = GatherRows.apply(self.params, index)  # (N, 2^m, F)
-        out = None
-        for c, bits in enumerate(self.corner_bits.tolist()):
-            weight = None
-            for axis, bit in enumerate(bits):
-                factor = t[:, axis] if bit else 1.0 - t[:, axis]
-                weight = factor if weight is None else weight * factor
-            term = weight.unsqueeze(-1) * values[:, c]
-            out = term if out is None else out + term
-        return out
+        return index, corner_weights(t)
 
 
 class TcnnActivation(nn.Module):
