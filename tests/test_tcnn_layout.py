@@ -139,3 +139,22 @@ def test_tcnn_checkpoint_round_trip_and_native_configs_unchanged(tmp_path):
 def test_invalid_tcnn_settings_are_refused(bad, match):
     with pytest.raises(ValueError, match=match):
         FieldConfig(layout="tcnn", **bad).validated()
+
+
+@pytest.mark.parametrize("activation", ["ReLU", "LeakyReLU", "Sine", "Sigmoid", "Squareplus", "Softplus", "Tanh",
+                                        "Exponential", "None"])
+@pytest.mark.parametrize("interpolation, dim", [("Linear", 3), ("Smoothstep", 2), ("Nearest", 3)])
+def test_closed_form_gradient_equals_autograd(activation, interpolation, dim):
+    rng = np.random.default_rng(6)
+    _, field, _, _ = _field(rng, dim=dim, levels=3, base_resolution=4, log2_table_size=8, hidden=8, layers=2,
+                            activation=activation, interpolation=interpolation, input_map="signed")
+    for layer in field.mlp:  # keep Exponential's outputs small
+        if isinstance(layer, torch.nn.Linear):
+            layer.weight.data *= 0.3
+    x = torch.rand(128, dim) * 2 - 1
+    value, grad = field.value_and_gradient(x)
+    xr = x.clone().requires_grad_()
+    expect = torch.autograd.grad(field(xr).sum(), xr, allow_unused=True)[0]
+    expect = torch.zeros_like(x) if expect is None else expect  # Nearest: piecewise constant
+    assert torch.equal(value, field(x))
+    assert torch.allclose(grad, expect, rtol=1e-4, atol=1e-5 * float(expect.abs().max()) + 1e-7)

@@ -56,13 +56,14 @@ class HybridField(nn.Module):
         >>> bool(torch.allclose(grad, ad, atol=1e-6)), value.shape, grad.shape
         (True, torch.Size([5]), torch.Size([5, 3]))
         """
-        if self.config.layout == "tcnn":
-            return self._autograd_value_and_gradient(points)
         z, grad = self.encoding.forward_with_gradient(points)  # (N, C), (N, m, C)
         for layer in self.mlp:
             if isinstance(layer, nn.Linear):
                 z = layer(z)
                 grad = grad @ layer.weight.T  # (N, m, in) @ (in, out): one GEMM over N * m rows
+            elif hasattr(layer, "derivative"):  # a tcnn activation
+                grad = grad * layer.derivative(z).unsqueeze(1)
+                z = layer(z)
             else:  # ReLU
                 on = z > 0
                 z = z * on
@@ -70,21 +71,6 @@ class HybridField(nn.Module):
         if self.config.out_dim == 1:
             return z.squeeze(-1), grad.squeeze(-1)
         return z, grad.transpose(1, 2)
-
-    def _autograd_value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The tcnn layout's values and gradients by autograd (graph kept when grad is on)."""
-        keep = torch.is_grad_enabled()
-        with torch.enable_grad():
-            x = points.detach().requires_grad_(True) if not points.requires_grad else points
-            value = self(x)
-            rows = value.reshape(len(x), -1)
-            grads = [torch.autograd.grad(rows[:, j].sum(), x, create_graph=keep, retain_graph=True)[0]
-                     for j in range(rows.shape[1])]
-        if not keep:
-            value = value.detach()
-        if self.config.out_dim == 1:
-            return value, grads[0]
-        return value, torch.stack(grads, dim=1)
 
     def grid_parameters(self) -> list[nn.Parameter]:
         return list(self.encoding.parameters())

@@ -115,12 +115,11 @@ def corner_rows(grid: torch.Tensor, resolution: int, rows: int, config: FieldCon
     return (out & MASK32) % rows
 
 
-def corner_weights(t: torch.Tensor) -> torch.Tensor:
-    """Interpolation weights (N, 2^m) of the corners from the per-axis weights ``t`` (N, m),
-    each the product of its axis factors (1 - t_i or t_i) in axis order, as tiny-cuda-nn
-    multiplies them."""
-    n, dim = t.shape
-    factors = torch.stack([1.0 - t, t], dim=-1)
+def corner_weights(factors: torch.Tensor) -> torch.Tensor:
+    """Interpolation weights (N, 2^m) of the corners from the per-axis factors (N, m, 2)
+    (``1 - t_i`` and ``t_i``), each the product of its axis factors in axis order, as
+    tiny-cuda-nn multiplies them."""
+    n, dim, _ = factors.shape
     out = factors[:, 0]
     for axis in range(1, dim):
         out = (out.unsqueeze(1) * factors[:, axis].unsqueeze(-1)).reshape(n, -1)
@@ -160,9 +159,35 @@ class TcnnGrid(nn.Module):
             out = out + weights[:, :, c] * values[:, :, c]
         return out.reshape(len(x), -1)  # channel l * F + f
 
-    def _level(self, x: torch.Tensor, scale: float, resolution: int, offset: int,
-               rows: int) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Table rows (N, 2^m) of a level's corners and their weights (N, 2^m)."""
+    def forward_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features (N, L*F) (equal to :meth:`forward`) and their derivatives with respect to
+        the points (N, m, L*F), in closed form: axis i's factor of each corner weight is
+        replaced by its derivative, ``-+ dt_i/dx_i`` with ``dt/dx = S_l`` (Linear; times
+        ``6 t (1 - t)`` for Smoothstep, times 1/2 for the signed input map; Nearest: 0)."""
+        x = points.to(torch.float32)
+        chain = 0.5 if self.config.input_map == "signed" else 1.0
+        if self.config.input_map == "signed":
+            x = (x + 1.0) * 0.5
+        parts = [self._level(x, scale, resolution, offset, rows, slope=scale * chain)
+                 for (scale, resolution), (offset, rows) in zip(self.scales, self.tables)]
+        index = torch.stack([p[0] for p in parts], dim=1)
+        values = GatherRows.apply(self.params, index)  # (N, L, 2^m, F)
+        n, levels, _, features = values.shape
+        if self.config.interpolation == "Nearest":
+            value = values[:, :, 0].reshape(n, -1)
+            return value, value.new_zeros(n, x.shape[1], levels * features)
+        weights = torch.stack([p[1] for p in parts], dim=1).unsqueeze(-1)
+        value = weights[:, :, 0] * values[:, :, 0]
+        for c in range(1, values.shape[2]):
+            value = value + weights[:, :, c] * values[:, :, c]
+        slopes = torch.stack([p[2] for p in parts], dim=1)  # (N, L, m, 2^m)
+        grad = torch.einsum("nlmc,nlcf->nmlf", slopes, values)
+        return value.reshape(n, -1), grad.reshape(n, x.shape[1], levels * features)
+
+    def _level(self, x: torch.Tensor, scale: float, resolution: int, offset: int, rows: int,
+               slope: float | None = None) -> tuple[torch.Tensor, ...]:
+        """Table rows (N, 2^m) of a level's corners, their weights (N, 2^m) and, given the
+        slope dt/dx, the weights' derivatives (N, m, 2^m)."""
         # one rounding of scale * x + 0.5 (CUDA contracts it to a fused multiply-add)
         pos = (x.to(torch.float64) * scale + 0.5).to(torch.float32)
         floor = torch.floor(pos).detach()
@@ -171,9 +196,18 @@ class TcnnGrid(nn.Module):
         index = corner_rows(grid, resolution, rows, self.config) + offset
         if self.config.interpolation == "Nearest":
             return index, None
+        dt = None if slope is None else torch.full_like(t, slope)
         if self.config.interpolation == "Smoothstep":
+            if dt is not None:
+                dt = dt * 6.0 * t * (1.0 - t)
             t = t * t * (3.0 - 2.0 * t)
-        return index, corner_weights(t)
+        factors = torch.stack([1.0 - t, t], dim=-1)  # (N, m, 2)
+        if dt is None:
+            return index, corner_weights(factors)
+        d_factors = torch.stack([-dt, dt], dim=-1)
+        slopes = [corner_weights(torch.cat([factors[:, :i], d_factors[:, i:i + 1], factors[:, i + 1:]], dim=1))
+                  for i in range(x.shape[1])]
+        return index, corner_weights(factors), torch.stack(slopes, dim=1)
 
 
 class TcnnActivation(nn.Module):
@@ -209,6 +243,29 @@ class TcnnActivation(nn.Module):
         if name == "Tanh":
             return torch.tanh(x)
         raise ValueError(f"unknown tiny-cuda-nn activation {name!r}")
+
+    def derivative(self, x: torch.Tensor) -> torch.Tensor:
+        """d activation / dx at the pre-activations ``x``."""
+        name = self.name
+        if name == "None":
+            return torch.ones_like(x)
+        if name == "ReLU":
+            return (x > 0).to(x.dtype)
+        if name == "LeakyReLU":
+            return torch.where(x > 0, torch.ones_like(x), torch.full_like(x, 0.01))
+        if name == "Exponential":
+            return torch.exp(x)
+        if name == "Sine":
+            return torch.cos(x)
+        if name == "Sigmoid":
+            s = torch.sigmoid(x)
+            return s * (1.0 - s)
+        if name == "Squareplus":
+            y = x * K_ACT
+            return 0.5 * (1.0 + y / torch.sqrt(y * y + 4.0))
+        if name == "Softplus":
+            return torch.sigmoid(x * K_ACT)
+        return 1.0 - torch.tanh(x) ** 2  # Tanh
 
     def extra_repr(self) -> str:
         return self.name
