@@ -18,13 +18,13 @@ import numpy as np
 
 from hnf_cli.errors import HnfError
 from hnf_cli.fields.checkpoint import Checkpoint
-from hnf_cli.fields.field import HybridField
 from hnf_cli.interop.tcnn_config import (
     build_field,
     field_config_from_tcnn,
     pack_params,
     tcnn_config_blocks,
     unpack_params,
+    with_input_map,
 )
 from hnf_cli.io.limits import memory_budget_bytes
 
@@ -130,17 +130,7 @@ def snapshot_object(checkpoint: Checkpoint) -> dict[str, Any]:
     config = field.config
     center, scale = list(checkpoint.center), float(checkpoint.scale)
     if config.input_map == "signed":
-        if config.output_activation != "None":
-            raise HnfError("an instant-ngp snapshot needs a field on [0, 1]^3; this field is on [-1, 1]^3 with "
-                           f"output activation {config.output_activation}, which cannot be rescaled exactly")
-        from dataclasses import replace
-
-        unit = HybridField(replace(config, input_map="unit"))
-        state = {k: v.detach().clone() for k, v in field.state_dict().items()}
-        last = max((k for k in state if k.startswith("mlp.")), key=lambda k: int(k.split(".")[1]))
-        state[last] = state[last] * 0.5  # the output layer: halves the distance, exactly
-        unit.load_state_dict(state)
-        field = unit
+        field = with_input_map(field, "unit", 0.5)  # distances in [0, 1] units: half, exactly
         # u = (x_n + 1) / 2 with x_n = (x - c) s: u = (x - (c - 1/s)) (s / 2)
         center, scale = [c - 1.0 / scale for c in center], scale / 2.0
     params = pack_params(field)

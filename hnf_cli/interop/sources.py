@@ -185,22 +185,12 @@ def to_signed_cube(ckpt: Checkpoint) -> Checkpoint:
     (to the rounding of the coordinate change, below 1e-7 of the cube). Needs output
     activation None, as every SDF network has.
     """
-    from dataclasses import replace
-
-    from hnf_cli.fields.field import HybridField
+    from hnf_cli.interop.tcnn_config import with_input_map
 
     config = ckpt.field.config
     if getattr(config, "layout", None) != "tcnn" or config.input_map != "unit":
         return ckpt
-    if config.output_activation != "None":
-        raise HnfError(f"this tiny-cuda-nn field's output activation is {config.output_activation}; hnf reads "
-                       "signed distance fields, whose output activation is None")
-    field = HybridField(replace(config, input_map="signed"))
-    state = {k: v.detach().clone() for k, v in ckpt.field.state_dict().items()}
-    last = max((k for k in state if k.startswith("mlp.")), key=lambda k: int(k.split(".")[1]))
-    state[last] = state[last] * 2.0
-    field.load_state_dict(state)
-    ckpt.field = field.eval()
+    ckpt.field = with_input_map(ckpt.field, "signed", 2.0)
     ckpt.center = [c + 0.5 / ckpt.scale for c in ckpt.center]
     ckpt.scale = 2.0 * ckpt.scale
     ckpt.source = {**ckpt.source, "domain": "[0, 1]^3 of the source, placed on [-1, 1]^3"}

@@ -183,6 +183,23 @@ def pack_params(field: HybridField) -> np.ndarray:
     return np.concatenate([pack_network(field), grid])
 
 
+def with_input_map(field: HybridField, input_map: str, output_factor: float) -> HybridField:
+    """A copy of a tcnn field with another input map and its output matrix times
+    ``output_factor`` (a power of two: exact), to move it between [0, 1]^m and [-1, 1]^m.
+    Needs output activation None."""
+    from dataclasses import replace
+
+    if field.config.output_activation != "None":
+        raise HnfError(f"this tiny-cuda-nn field's output activation is {field.config.output_activation}; hnf "
+                       "moves signed distance fields (output activation None) between [0, 1]^3 and [-1, 1]^3")
+    state = {k: v.detach().clone() for k, v in field.state_dict().items()}
+    last = max((k for k in state if k.startswith("mlp.")), key=lambda k: int(k.split(".")[1]))
+    state[last] = state[last] * output_factor
+    out = HybridField(replace(field.config, input_map=input_map))
+    out.load_state_dict(state)
+    return out.eval()
+
+
 def build_field(config: FieldConfig, state: dict[str, torch.Tensor], what: str,
                 max_memory_mb: float | None = None) -> HybridField:
     """A tcnn field holding ``state``; refuses NaN or infinite weights and fields over the
