@@ -217,10 +217,17 @@ def _reason(exc: BaseException) -> str:
     return lines[0][:160] if lines else type(exc).__name__
 
 
-def load_field(path: str | Path, device: str | torch.device = "cpu") -> NormalizedField:
-    """Load a checkpoint and return the field in the original mesh frame and units.
+def load_field(path: str | Path, device: str | torch.device = "cpu", **source: Any) -> NormalizedField:
+    """Load a checkpoint, or any field source hnf imports (an instant-ngp snapshot, a
+    torch.export program, ...: :func:`hnf_cli.interop.sources.load_source`, whose
+    :class:`~hnf_cli.interop.sources.SourceOptions` are the keywords), and return the field
+    in the original mesh frame and units.
 
     >>> field = load_field("bunny.ckpt")          # doctest: +SKIP
     >>> sdf = field(torch.tensor([[0.0, 0.1, 0.0]]))  # signed distance, mesh units
+    >>> ngp = load_field("bunny.ingp", frame=(0.5, -1.0, -1.0, -1.0))  # doctest: +SKIP
     """
-    return load_checkpoint(path, device).normalized_field().to(device).eval()
+    from hnf_cli.interop.sources import SourceOptions, load_source
+
+    ckpt = load_source(path, device, options=SourceOptions(**source))
+    return ckpt.normalized_field().to(device).eval()
