@@ -138,3 +138,27 @@ def test_export_refuses_native_fields_and_import_refuses_opaque_ones(tmp_path, c
     code, _, err = run_cli(["normals", tmp_path / "native.ckpt", "--frame", "1,0,0,0", "-o", tmp_path / "n.h5"],
                            capsys)
     assert_one_line_error(code, err, 2, "imported fields only")
+
+
+def test_frame_from_mesh_answers_in_the_mesh_frame(tmp_path, capsys):
+    import trimesh
+
+    rng = np.random.default_rng(8)
+    obj, enc, mats = synthetic_snapshot(rng)
+    path = _snapshot_file(tmp_path, "s.msgpack", obj)
+    mesh = trimesh.creation.box(extents=(4.0, 2.0, 1.0))
+    mesh.apply_translation((10.0, 0.0, -3.0))
+    mesh.export(tmp_path / "box.obj")
+    # instant-ngp: box [8, 12] x [-1, 1] x [-3.5, -2.5] inflated by 0.5 % of its diagonal, longest side
+    pad = 0.005 * np.linalg.norm([4.0, 2.0, 1.0])
+    side = 4.0 + 2 * pad
+    pts = rng.uniform(-0.9, 0.9, (100, 3)) * [2, 1, 0.5] + [10.0, 0.0, -3.0]
+    np.save(tmp_path / "pts.npy", pts)
+    code, _, err = run_cli(["normals", path, "--frame-from-mesh", tmp_path / "box.obj", "--points",
+                            tmp_path / "pts.npy", "-o", tmp_path / "n.h5", "--quiet"], capsys)
+    assert code == 0, err
+    with h5py.File(tmp_path / "n.h5") as f:
+        sdf = f["sdf"][:]
+    u = (pts - [10.0, 0.0, -3.0]) / side + 0.5
+    expect = _reference(u, enc, mats) * side  # distances in mesh units
+    np.testing.assert_allclose(sdf, expect, rtol=1e-3, atol=1e-4 * np.abs(expect).max())
