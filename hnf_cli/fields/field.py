@@ -20,6 +20,10 @@ class HybridField(nn.Module):
         super().__init__()
         self.config = config.validated()
         self.encoding = build_encoding(self.config)
+        if self.config.layout == "tcnn":
+            from hnf_cli.fields.tcnn import tcnn_mlp
+            self.mlp = tcnn_mlp(self.config)
+            return
         layers: list[nn.Module] = []
         width = self.config.encoding_width
         for _ in range(self.config.layers):
@@ -57,6 +61,9 @@ class HybridField(nn.Module):
             if isinstance(layer, nn.Linear):
                 z = layer(z)
                 grad = grad @ layer.weight.T  # (N, m, in) @ (in, out): one GEMM over N * m rows
+            elif hasattr(layer, "derivative"):  # a tcnn activation
+                grad = grad * layer.derivative(z).unsqueeze(1)
+                z = layer(z)
             else:  # ReLU
                 on = z > 0
                 z = z * on
@@ -81,6 +88,9 @@ def field_memory_bytes(config: FieldConfig) -> int:
     >>> field_memory_bytes(FieldConfig())  # the default hash grid: mostly 16 x 2^19 x 2 floats
     48816748
     """
+    if config.layout == "tcnn":
+        from hnf_cli.fields.tcnn import tcnn_parameter_count
+        return 4 * tcnn_parameter_count(config)
     grid = sum(rows for rows, _ in grid_tables(config)) * config.features
     widths = [config.encoding_width] + [config.hidden] * config.layers + [config.out_dim]
     mlp = sum(fan_in * fan_out + fan_out for fan_in, fan_out in zip(widths[:-1], widths[1:]))
