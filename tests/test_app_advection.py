@@ -4,6 +4,7 @@ pulse, one refit step of a tiny field, and the upwind grid solver."""
 from __future__ import annotations
 
 import copy
+import math
 
 import pytest
 import torch
@@ -102,3 +103,34 @@ def test_spectral_euler_reproduces_one_exact_euler_step():
     expected = float(torch.mean((target - adv.analytic_solution(pts, adv.DT)) ** 2))
     assert run.mse[0] < 1e-20
     assert run.mse[1] == pytest.approx(expected, rel=1e-3)  # the pulse is periodic only to ~3e-4
+
+
+def test_one_midpoint_and_rk4_step_of_a_tiny_field_beat_forward_euler():
+    """One step of dt = 0.2 from the same fitted field: forward Euler's local error
+    (dt^2/2 (a.grad)^2 u, up to 0.25) dominates its MSE against the exact u(t = dt);
+    the implicit midpoint rule (3 fixed-point refits; local error O(dt^3)) and RK4
+    (4 refits; O(dt^5)) are at least 5x closer."""
+    from hnf_cli.applications.integrators import Scheme
+
+    torch.manual_seed(0)
+    field = HybridField(adv.advection_field_config(levels=3, min_res=8, max_res=32, hidden=32))
+    refit = adv.RefitConfig(iters=60, points=2**12, batch=2**11, boundary_points=128, init_iters=200,
+                            lr=2e-3, init_lr=1e-2)
+    adv.fit_initial_condition(field, refit, seed=0)
+    mse = {}
+    for name in ("euler", "midpoint", "rk4"):
+        moved = copy.deepcopy(field)
+        loss = adv.advection_step(moved, method="polyfit", dt=0.2, sigma=0.01, k=64, sampler="sobol", refit=refit,
+                                  seed=1, scheme=Scheme(name, 3))
+        mse[name] = adv.field_mse(moved, 0.2)
+        assert loss < 1e-3
+    assert mse["midpoint"] < mse["euler"] / 5  # measured 2.7e-5 against 5.1e-4
+    assert mse["rk4"] < mse["euler"] / 5  # measured 2.2e-5
+
+
+def test_a_diverging_refit_target_is_reported_as_nan():
+    field = HybridField(adv.advection_field_config(levels=2, min_res=4, max_res=8, hidden=8))
+    with torch.no_grad():
+        next(field.parameters()).fill_(float("nan"))
+    refit = adv.RefitConfig(iters=2, points=64, batch=32, boundary_points=8)
+    assert math.isnan(adv.advection_step(field, method="ad", refit=refit))

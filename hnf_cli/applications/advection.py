@@ -36,6 +36,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from hnf_cli.applications import integrators
+from hnf_cli.applications.integrators import Scheme
 from hnf_cli.errors import HnfUsageError
 
 Field = Callable[[torch.Tensor], torch.Tensor]
@@ -113,6 +115,20 @@ def zero_extended(u: Field) -> Field:
     return extended
 
 
+def gradient_rate(u: Field, points: torch.Tensor, *, method: str = "polyfit", velocity: Sequence[float] = VELOCITY,
+                  sigma: float | None = None, k: int = 64, sampler: str = "iid", seed: int | None = 0) -> torch.Tensor:
+    """The advection rate ``-a . grad u`` at ``points`` ``(N, 2)`` -> ``(N,)``, with
+    ``grad u`` by ``method`` as in :func:`euler_target` (detached)."""
+    from hnf_cli.operators import gradient
+
+    if method == "fd":
+        g = gradient(u, points, "fd", h=sigma)
+    else:
+        g = gradient(u, points, method, sigma=sigma, k=k, sampler=sampler, seed=seed)
+    a = torch.as_tensor(velocity, dtype=g.dtype)
+    return -(g * a).sum(-1).detach()
+
+
 def euler_target(u: Field, points: torch.Tensor, *, method: str = "polyfit", velocity: Sequence[float] = VELOCITY,
                  dt: float = DT, sigma: float | None = None, k: int = 64, sampler: str = "iid",
                  seed: int | None = 0) -> torch.Tensor:
@@ -122,16 +138,10 @@ def euler_target(u: Field, points: torch.Tensor, *, method: str = "polyfit", vel
     ``polyfit``, ``fd``, ...) and its options ``sigma`` (polyfit, gad: sample width),
     ``k``, ``sampler``, ``seed``; ``fd`` uses ``sigma`` as its step ``h``.
     """
-    from hnf_cli.operators import gradient
-
-    if method == "fd":
-        g = gradient(u, points, "fd", h=sigma)
-    else:
-        g = gradient(u, points, method, sigma=sigma, k=k, sampler=sampler, seed=seed)
-    a = torch.as_tensor(velocity, dtype=g.dtype)
+    rate = gradient_rate(u, points, method=method, velocity=velocity, sigma=sigma, k=k, sampler=sampler, seed=seed)
     with torch.no_grad():
         value = u(points).reshape(-1)
-    return (value - dt * (g * a).sum(-1).to(value.dtype)).detach()
+    return (value + dt * rate.to(value.dtype)).detach()
 
 
 @dataclass(frozen=True)
@@ -139,10 +149,11 @@ class RefitConfig:
     """Settings of the per-step refit (Adam on MSE, warm-started from the previous field)."""
 
     iters: int = 60
-    """Adam steps per time step."""
+    """Adam steps per refit; a time step makes ``Scheme.fits_per_step`` refits (1 for
+    forward Euler, the fixed-point iterations for midpoint, 4 for RK4)."""
     points: int = 2**14
-    """Uniform interior points per time step (fresh each step; their targets are
-    computed once per step)."""
+    """Uniform interior points per time step (fresh each step, shared by its refits;
+    each target is computed once)."""
     batch: int = 2**13
     """Points per Adam step, drawn from those."""
     boundary_points: int = 512
@@ -222,42 +233,79 @@ def fit_initial_condition(field_: torch.nn.Module, refit: RefitConfig = RefitCon
                           lr=refit.init_lr, lr_final=refit.lr, generator=gen)
 
 
+class _Diverged(Exception):
+    """A refit target or loss became non-finite."""
+
+
 def advection_step(field_: torch.nn.Module, *, method: str = "polyfit", velocity: Sequence[float] = VELOCITY,
                    dt: float = DT, sigma: float | None = None, k: int = 64, sampler: str = "iid",
-                   refit: RefitConfig = RefitConfig(), seed: int = 0) -> float:
-    """Advance a field by one forward-Euler step of ``dt`` seconds, in place.
+                   refit: RefitConfig = RefitConfig(), seed: int = 0, scheme: Scheme = Scheme()) -> float:
+    """Advance a field by one step of ``dt`` seconds with the integrator ``scheme``, in place.
 
-    A frozen copy of ``field_`` (``u^n``, continued by 0 outside the square, see
-    :func:`zero_extended`) gives the targets ``u^n - dt a . grad u^n``
-    (:func:`euler_target` with ``method``, ``sigma``, ``k``, ``sampler``) at
-    ``refit.points`` uniform points; then ``field_`` itself (warm start) is fitted to
-    them with ``refit.iters`` Adam steps, with u = 0 on the boundary. ``seed`` seeds
-    the points, batches and the polynomial fit's samples (use the step index).
+    The step's ``refit.points`` uniform points ``P`` are fixed for the step. Each rate
+    is ``-a . grad v`` at ``P`` (:func:`gradient_rate` with ``method``, ``sigma``,
+    ``k``, ``sampler``) of a frozen state ``v`` continued by 0 outside the square
+    (:func:`zero_extended`); each fit is a copy of a state (warm start) fitted by
+    ``refit.iters`` Adam steps to its target at ``P`` with u = 0 on the boundary
+    (:func:`fit_to_targets`). Forward Euler makes one fit, the implicit midpoint rule
+    ``scheme.fixed_point_iters``, RK4 four (:func:`hnf_cli.applications.integrators.step`).
+    ``seed`` seeds the points, batches and the polynomial fit's samples (use the step
+    index).
 
     Returns
     -------
     float
-        The refit's final loss (``nan`` if it diverged).
+        The last refit's final loss (``nan`` if a target or a refit diverged).
     """
     refit = refit.validated()
+    scheme = scheme.validated()
     gen = torch.Generator().manual_seed(seed)
-    previous = copy.deepcopy(field_).eval().requires_grad_(False)
     points = sample_square(refit.points, gen)
-    targets = euler_target(zero_extended(previous), points, method=method, velocity=velocity, dt=dt, sigma=sigma, k=k,
-                           sampler=sampler, seed=seed).float()
-    if not bool(torch.isfinite(targets).all()):
+    calls = [0]
+    losses: list[float] = []
+
+    def values(u: torch.nn.Module) -> torch.Tensor:
+        with torch.no_grad():
+            return u(points).reshape(-1).float()
+
+    def rate(u: torch.nn.Module) -> torch.Tensor:
+        calls[0] += 1
+        frozen = u.eval().requires_grad_(False)
+        r = gradient_rate(zero_extended(frozen), points, method=method, velocity=velocity, sigma=sigma, k=k,
+                          sampler=sampler, seed=seed if calls[0] == 1 else seed * 7919 + calls[0]).float()
+        if not bool(torch.isfinite(r).all()):
+            raise _Diverged
+        return r
+
+    def fit(target: torch.Tensor, warm: torch.nn.Module) -> torch.nn.Module:
+        if not bool(torch.isfinite(target).all()):
+            raise _Diverged
+        new = copy.deepcopy(warm).requires_grad_(True)
+        loss = fit_to_targets(new, points, target, iters=refit.iters, batch=refit.batch,
+                              boundary_points=refit.boundary_points, boundary_weight=refit.boundary_weight,
+                              lr=refit.lr, generator=gen)
+        if not math.isfinite(loss):
+            raise _Diverged
+        losses.append(loss)
+        return new.eval()
+
+    start = copy.deepcopy(field_).eval()
+    try:
+        result = integrators.step(start, dt, values=values, rate=rate, fit=fit, scheme=scheme)
+    except _Diverged:
         return float("nan")
-    return fit_to_targets(field_, points, targets, iters=refit.iters, batch=refit.batch,
-                          boundary_points=refit.boundary_points, boundary_weight=refit.boundary_weight,
-                          lr=refit.lr, generator=gen)
+    field_.load_state_dict(result.state_dict())
+    field_.eval()
+    return losses[-1]
 
 
 @torch.no_grad()
-def field_mse(u: Field, t: float, resolution: int = 129, velocity: Sequence[float] = VELOCITY) -> float:
-    """Mean squared error of ``u`` against the analytic solution at time ``t`` (s) on
-    the ``resolution^2`` nodes of a uniform grid over [-1, 1]^2."""
+def field_mse(u: Field, t: float, resolution: int = 129, velocity: Sequence[float] = VELOCITY,
+              center: Sequence[float] = CENTER, std: float = PULSE_STD) -> float:
+    """Mean squared error of ``u`` against the analytic solution (pulse ``center``,
+    ``std``) at time ``t`` (s) on the ``resolution^2`` nodes of a uniform grid over [-1, 1]^2."""
     pts = grid_points(resolution)
-    err = u(pts.float()).reshape(-1).double() - analytic_solution(pts, t, velocity)
+    err = u(pts.float()).reshape(-1).double() - analytic_solution(pts, t, velocity, center, std)
     return float(torch.mean(err**2))
 
 
@@ -268,18 +316,33 @@ def field_image(u: Field, resolution: int = 129) -> np.ndarray:
     return u(grid_points(resolution).float()).reshape(resolution, resolution).double().numpy()
 
 
-def upwind_step(u: np.ndarray, h: float, dt: float, velocity: Sequence[float] = VELOCITY) -> np.ndarray:
-    """One forward-Euler, first-order upwind step on grid nodes (first index x).
-
-    ``u`` is ``(n, n)`` including the boundary nodes, which stay 0 (Dirichlet).
-    """
+def upwind_rate(u: np.ndarray, h: float, velocity: Sequence[float] = VELOCITY) -> np.ndarray:
+    """The first-order upwind semi-discretisation ``-a . grad_h u`` on grid nodes (first
+    index x): ``(n, n)`` including the boundary nodes, where it is 0 (Dirichlet)."""
     ax, ay = velocity
     out = np.zeros_like(u)
     c = u[1:-1, 1:-1]
     dx = (c - u[:-2, 1:-1]) / h if ax >= 0 else (u[2:, 1:-1] - c) / h
     dy = (c - u[1:-1, :-2]) / h if ay >= 0 else (u[1:-1, 2:] - c) / h
-    out[1:-1, 1:-1] = c - dt * (ax * dx + ay * dy)
+    out[1:-1, 1:-1] = -(ax * dx + ay * dy)
     return out
+
+
+def upwind_step(u: np.ndarray, h: float, dt: float, velocity: Sequence[float] = VELOCITY,
+                scheme: Scheme = Scheme()) -> np.ndarray:
+    """One step of the upwind semi-discretisation (:func:`upwind_rate`) with ``scheme``
+    (default forward Euler: the classic first-order upwind scheme) on grid nodes.
+
+    ``u`` is ``(n, n)`` including the boundary nodes, which stay 0 (Dirichlet).
+    """
+
+    def fit(target: np.ndarray, warm: np.ndarray) -> np.ndarray:
+        out = np.array(target, copy=True)
+        out[0, :] = out[-1, :] = out[:, 0] = out[:, -1] = 0.0
+        return out
+
+    return integrators.step(u, dt, values=lambda v: v, rate=lambda v: upwind_rate(v, h, velocity), fit=fit,
+                            scheme=scheme)
 
 
 @dataclass
@@ -322,8 +385,10 @@ class AdvectionRun:
 
 
 def fd_advection(resolution: int = 65, steps: int = STEPS, dt: float = DT, velocity: Sequence[float] = VELOCITY,
-                 snapshot_steps: Sequence[int] = (), image_resolution: int = 129) -> AdvectionRun:
-    """Finite-difference grid solver: upwind + forward Euler on ``resolution^2`` nodes.
+                 snapshot_steps: Sequence[int] = (), image_resolution: int = 129,
+                 scheme: Scheme = Scheme(), center: Sequence[float] = CENTER, std: float = PULSE_STD) -> AdvectionRun:
+    """Finite-difference grid solver: upwind in space, ``scheme`` in time (default
+    forward Euler) on ``resolution^2`` nodes.
 
     Raises HnfUsageError when the step violates the CFL condition
     ``dt (|a_x| + |a_y|) / h <= 1`` (``h = 2 / (resolution - 1)``). The MSE is over
@@ -336,15 +401,16 @@ def fd_advection(resolution: int = 65, steps: int = STEPS, dt: float = DT, veloc
                             f"(use at most {int(2 / (dt * (abs(velocity[0]) + abs(velocity[1])))) + 1} nodes per axis)")
     start = time.perf_counter()
     pts = grid_points(resolution)
-    u = analytic_solution(pts, 0.0, velocity).reshape(resolution, resolution).numpy()
+    u = analytic_solution(pts, 0.0, velocity, center, std).reshape(resolution, resolution).numpy()
     u[0, :] = u[-1, :] = u[:, 0] = u[:, -1] = 0.0
-    run = AdvectionRun(f"FD grid ({resolution}^2 nodes, upwind)",
-                       info={"resolution": resolution, "h": h, "courant": courant})
+    scheme = scheme.validated()
+    name = f"FD grid ({resolution}^2 nodes, upwind" + ("" if scheme.name == "euler" else f", {scheme.label}") + ")"
+    run = AdvectionRun(name, info={"resolution": resolution, "h": h, "courant": courant, "integrator": scheme.name})
     snaps = set(snapshot_steps)
 
     def record(step: int) -> None:
         t = step * dt
-        exact = analytic_solution(pts, t, velocity).reshape(resolution, resolution).numpy()
+        exact = analytic_solution(pts, t, velocity, center, std).reshape(resolution, resolution).numpy()
         run.times.append(t)
         run.mse.append(float(np.mean((u - exact) ** 2)))
         if step in snaps:
@@ -352,26 +418,30 @@ def fd_advection(resolution: int = 65, steps: int = STEPS, dt: float = DT, veloc
 
     record(0)
     for step in range(1, steps + 1):
-        u = upwind_step(u, h, dt, velocity)
+        u = upwind_step(u, h, dt, velocity, scheme)
         record(step)
     run.seconds = time.perf_counter() - start
     return run
 
 
-def spectral_euler(sigma: float = 0.0, steps: int = STEPS, dt: float = DT, velocity: Sequence[float] = VELOCITY,
-                   resolution: int = 256) -> AdvectionRun:
-    """Forward Euler with the exact gradient of the Gaussian-smoothed solution.
+def spectral_ideal(sigma: float = 0.0, steps: int = STEPS, dt: float = DT, velocity: Sequence[float] = VELOCITY,
+                   resolution: int = 256, scheme: Scheme = Scheme(), center: Sequence[float] = CENTER,
+                   std: float = PULSE_STD) -> AdvectionRun:
+    """The ideal scheme: ``scheme`` in time with the exact gradient of the
+    Gaussian-smoothed solution, ``u_t = -a . grad(G_sigma * u)``.
 
-    ``u^{n+1} = u^n - dt a . grad(G_sigma * u^n)`` solved exactly in Fourier space on a
-    periodic ``resolution^2`` grid over [-1, 1)^2 (the pulse stays far from the
-    boundary, so periodicity does not matter). With ``sigma > 0`` this is the limit of
-    the linear polynomial fit for infinitely many Gaussian samples (its expected
-    gradient is the gradient of the field smoothed by N(0, sigma^2 I)); it isolates
-    the error of the time integrator from that of the field and its sampling. Each
-    Fourier mode is multiplied per step by ``1 - i dt (a . k) exp(-sigma^2 |k|^2 / 2)``,
-    of modulus > 1: forward Euler amplifies every mode that the smoothing leaves.
-    MSE over the grid nodes.
+    Solved exactly in Fourier space on a periodic ``resolution^2`` grid over [-1, 1)^2
+    (the pulse stays far from the boundary, so periodicity does not matter), with exact
+    fits. With ``sigma > 0`` this is the limit of the linear polynomial fit for
+    infinitely many Gaussian samples (its expected gradient is the gradient of the field
+    smoothed by N(0, sigma^2 I)); it isolates the error of the time integrator and the
+    smoothing from that of the field and its sampling. Each Fourier mode is multiplied
+    per step by :func:`~hnf_cli.applications.integrators.amplification` of
+    ``z = -i dt (a . k) exp(-sigma^2 |k|^2 / 2)``: forward Euler's factor has modulus
+    > 1 (it amplifies every mode the smoothing leaves), RK4's and the converged
+    midpoint rule's at most 1 for ``|z| < 2``. MSE over the grid nodes.
     """
+    scheme = scheme.validated()
     start = time.perf_counter()
     h = 2.0 / resolution
     s = np.linspace(-1.0, 1.0, resolution, endpoint=False)
@@ -379,19 +449,56 @@ def spectral_euler(sigma: float = 0.0, steps: int = STEPS, dt: float = DT, veloc
     pts = torch.from_numpy(np.stack([gx.ravel(), gy.ravel()], axis=1))
     k = 2 * np.pi * np.fft.fftfreq(resolution, d=h)
     kx, ky = np.meshgrid(k, k, indexing="ij")
-    factor = 1 - 1j * dt * (velocity[0] * kx + velocity[1] * ky) * np.exp(-(sigma**2) * (kx**2 + ky**2) / 2)
-    spectrum = np.fft.fft2(analytic_solution(pts, 0.0, velocity).reshape(resolution, resolution).numpy())
-    run = AdvectionRun(f"Euler, exact grad of G_sigma*u (sigma={sigma:g})",
-                       info={"sigma": sigma, "resolution": resolution})
-    with np.errstate(over="ignore", invalid="ignore"):  # sigma = 0 overflows: the scheme is unstable
+    z = -1j * dt * (velocity[0] * kx + velocity[1] * ky) * np.exp(-(sigma**2) * (kx**2 + ky**2) / 2)
+    with np.errstate(over="ignore", invalid="ignore"):
+        factor = integrators.amplification(z, scheme)
+    spectrum = np.fft.fft2(analytic_solution(pts, 0.0, velocity, center, std).reshape(resolution, resolution).numpy())
+    run = AdvectionRun(f"ideal {scheme.label}, exact grad of G_sigma*u (sigma={sigma:g})",
+                       info={"sigma": sigma, "resolution": resolution, "integrator": scheme.name,
+                             "max_amplification": float(np.abs(factor).max())})
+    with np.errstate(over="ignore", invalid="ignore"):  # sigma = 0 overflows: Euler is unstable
         for step in range(steps + 1):
             if step > 0:
                 spectrum = spectrum * factor
-            exact = analytic_solution(pts, step * dt, velocity).reshape(resolution, resolution).numpy()
+            exact = analytic_solution(pts, step * dt, velocity, center, std).reshape(resolution, resolution).numpy()
             run.times.append(step * dt)
             run.mse.append(float(np.mean((np.fft.ifft2(spectrum).real - exact) ** 2)))
     run.seconds = time.perf_counter() - start
     return run
+
+
+def spectral_euler(sigma: float = 0.0, steps: int = STEPS, dt: float = DT, velocity: Sequence[float] = VELOCITY,
+                   resolution: int = 256) -> AdvectionRun:
+    """:func:`spectral_ideal` with forward Euler."""
+    return spectral_ideal(sigma, steps, dt, velocity, resolution, Scheme("euler"))
+
+
+def max_amplification(sigma: float, dt: float = DT, scheme: Scheme = Scheme(), velocity: Sequence[float] = VELOCITY,
+                      max_wavenumber: float = 2000.0) -> float:
+    """Largest factor by which one step of ``scheme`` with the ``sigma``-smoothed
+    gradient multiplies any Fourier mode, ``max |R(-i dt |a| kappa exp(-sigma^2 kappa^2 / 2))|``
+    over wavenumbers ``0 <= kappa <= max_wavenumber`` (rad per length unit; the worst
+    direction, k along a). Above 1 some mode grows every step: noise in the field there
+    is amplified exponentially."""
+    kappa = np.linspace(0.0, max_wavenumber, 200001)
+    speed = math.hypot(*velocity)
+    y = dt * speed * kappa * np.exp(-(sigma**2) * kappa**2 / 2)
+    return float(np.abs(integrators.amplification(-1j * y, scheme)).max())
+
+
+def stable_sigma(dt: float = DT, scheme: Scheme = Scheme(), velocity: Sequence[float] = VELOCITY,
+                 candidates: Sequence[float] = (0.005, 0.01, 0.02, 0.04, 0.08)) -> float:
+    """The stability rule for the polynomial fit's ``sigma``: the smallest of
+    ``candidates`` at which no Fourier mode grows (:func:`max_amplification` <= 1).
+
+    It needs neither the solution nor the field, only ``dt``, the velocity and the
+    integrator. Raises HnfUsageError when no candidate is stable (forward Euler never
+    is: ``|1 + i y| > 1``).
+    """
+    for sigma in sorted(candidates):
+        if max_amplification(sigma, dt, scheme, velocity) <= 1.0 + 1e-12:
+            return sigma
+    raise HnfUsageError(f"no sigma in {list(candidates)} keeps {scheme.validated().label} with dt = {dt:g} stable")
 
 
 def resample(grid: np.ndarray, resolution: int) -> np.ndarray:
@@ -407,8 +514,10 @@ def neural_advection(method: str, *, sigma: float | None = None, k: int = 64, sa
                      image_resolution: int = 129, eval_resolution: int = 129, config_overrides: dict | None = None,
                      initial_state: dict[str, torch.Tensor] | None = None,
                      progress: Callable[[int, float], None] | None = None,
-                     blowup: float = 1e3) -> AdvectionRun:
-    """Run the neural solver for ``steps`` steps with ``grad u`` by ``method``.
+                     blowup: float = 1e3, scheme: Scheme = Scheme(), center: Sequence[float] = CENTER,
+                     std: float = PULSE_STD) -> AdvectionRun:
+    """Run the neural solver for ``steps`` steps of the integrator ``scheme`` (default
+    forward Euler) with ``grad u`` by ``method``.
 
     The field (:func:`advection_field_config` with ``config_overrides``) is first
     fitted to the pulse (:func:`fit_initial_condition`) unless ``initial_state``
@@ -426,17 +535,21 @@ def neural_advection(method: str, *, sigma: float | None = None, k: int = 64, sa
     if initial_state is not None:
         u.load_state_dict(initial_state)
     else:
-        init_loss = fit_initial_condition(u, refit, seed=seed)
+        init_loss = fit_initial_condition(u, refit, seed=seed, initial=lambda x: gaussian_pulse(x, center, std))
     u.eval()
+    scheme = scheme.validated()
     label = "AD" if method == "ad" else method if sigma is None else f"{method} (sigma={sigma:g}, k={k})"
+    label = f"{label}, {scheme.label}"
     run = AdvectionRun(label, info={"method": method, "sigma": sigma, "k": k, "sampler": sampler,
+                                    "integrator": scheme.name, "fixed_point_iters": scheme.fixed_point_iters,
+                                    "refits_per_step": scheme.fits_per_step,
                                     "refit": asdict(refit), "init_loss": init_loss, "losses": []})
     snaps = set(snapshot_steps)
 
     def record(step: int) -> bool:
         t = step * dt
         img = field_image(u, eval_resolution)
-        exact = analytic_solution(grid_points(eval_resolution), t, velocity).reshape(img.shape).numpy()
+        exact = analytic_solution(grid_points(eval_resolution), t, velocity, center, std).reshape(img.shape).numpy()
         ok = bool(np.isfinite(img).all()) and float(np.abs(img).max()) < blowup
         run.times.append(t)
         run.mse.append(float(np.mean((img - exact) ** 2)) if ok else float("nan"))
@@ -448,7 +561,7 @@ def neural_advection(method: str, *, sigma: float | None = None, k: int = 64, sa
     record(0)
     for step in range(1, steps + 1):
         loss = advection_step(u, method=method, velocity=velocity, dt=dt, sigma=sigma, k=k, sampler=sampler,
-                              refit=refit, seed=seed * 100003 + step)
+                              refit=refit, seed=seed * 100003 + step, scheme=scheme)
         run.info["losses"].append(loss)
         if not math.isfinite(loss) or not record(step):
             run.crashed_at = step * dt
