@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 RUNS   ?= runs
 MESHES ?= ../shared/meshes
 
-.PHONY: help setup demo test lint docs bench bench-fields bench-operators render mesh table1 table2 image-gradients collisions advection clean
+.PHONY: help setup demo test lint docs bench bench-fields bench-operators render mesh table1 table2 image-gradients collisions advection advection-checks clean
 
 # `make` alone lists the targets (below) instead of installing anything
 .DEFAULT_GOAL := help
@@ -283,13 +283,25 @@ collisions:
 	  $(COLLISION_OPTS)
 
 ## advection: the paper's section 5.3: a Gaussian pulse advected by a 2D dense-grid field
-##   refitted every step (forward Euler, dt 0.05, 100 steps), grad u by AD or the polynomial
-##   fit, against the analytic solution and an upwind grid solver; MSE-vs-time plot and
-##   snapshots in $(RUNS)/advection (12 minutes on the shared 2-core CPU; ADVECTION_OPTS=--quick)
+##   refitted every step (implicit midpoint rule by 3 fixed-point refits, dt 0.05, 100 steps),
+##   grad u by AD or the polynomial fit (sigma 0.01), a forward-Euler polynomial-fit run,
+##   the upwind grid solver and the Fourier-space ideal schemes; MSE-vs-time plot and snapshots
+##   in $(RUNS)/advection (about 1 hour on the shared 2-core CPU; ADVECTION_OPTS=--quick,
+##   ADVECTION_OPTS="--integrator euler --sigmas 0.02,0.08" for the paper's text)
 ADVECTION_OPTS ?=
 advection:
 	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python examples/advection.py --out $(RUNS)/advection \
 	  $(ADVECTION_OPTS)
+
+## advection-checks: the two checks of `make advection`: RK4 to t = 2 s (same field and
+##   sigma), and sigma 0.01 / 0.02 on another pulse (centre (-0.5, -0.7), std 0.12, seed 1)
+##   to t = 1 s; into $(RUNS)/advection-rk4 and $(RUNS)/advection-sigma (about 40 minutes)
+advection-checks:
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python examples/advection.py --out $(RUNS)/advection-rk4 \
+	  --integrator rk4 --no-ad --check-integrators= --steps 40 --snapshots 0,1,2
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python examples/advection.py --out $(RUNS)/advection-sigma \
+	  --no-ad --check-integrators= --sigmas 0.01,0.02 --center=-0.5,-0.7 --std 0.12 --seed 1 --steps 20 \
+	  --snapshots 0,0.5,1
 
 ## clean: remove $(RUNS), benchmarks/results, the built site and the pytest cache
 clean:

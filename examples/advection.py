@@ -65,17 +65,19 @@ def parse_args() -> argparse.Namespace:
                         "refit, as INSR), euler (forward Euler, the paper's text) or rk4 (default midpoint)")
     p.add_argument("--midpoint-iters", type=int, default=3,
                    help="fixed-point iterations (refits) per midpoint step (default 3)")
-    p.add_argument("--check-integrators", default="rk4",
-                   help="further integrators of the polynomial-fit runs, comma-separated ('' for none; default rk4)")
-    p.add_argument("--sigmas", default="0.01", help="polynomial-fit widths, one run each (default 0.01)")
-    p.add_argument("--k", type=int, default=64, help="samples per polynomial fit")
+    p.add_argument("--check-integrators", default="euler",
+                   help="further integrators of the polynomial-fit runs, comma-separated ('' for none; default euler)")
+    p.add_argument("--sigmas", default="0.01",
+                   help="polynomial-fit widths, one run each (default 0.01: the stability rule's value for\n"
+                        "midpoint with 3 iterations at dt 0.05, see hnf_cli.applications.advection.stable_sigma)")
+    p.add_argument("--k", type=int, default=32, help="samples per polynomial fit (default 32)")
     p.add_argument("--sampler", default="iid", choices=["iid", "sobol", "shared"], help="polynomial-fit samples")
     p.add_argument("--no-ad", action="store_true", help="skip the autodiff run")
-    p.add_argument("--iters", type=int, default=60,
-                   help="Adam steps of each refit (default 60); the refit budget per time step is this\n"
+    p.add_argument("--iters", type=int, default=40,
+                   help="Adam steps of each refit (default 40); the refit budget per time step is this\n"
                         "times 1 (euler), --midpoint-iters (midpoint) or 4 (rk4)")
-    p.add_argument("--points", type=int, default=2**14, help="uniform points per refit (default 2^14)")
-    p.add_argument("--batch", type=int, default=2**13, help="points per Adam step (default 2^13)")
+    p.add_argument("--points", type=int, default=2**13, help="uniform points per time step (default 2^13)")
+    p.add_argument("--batch", type=int, default=2**12, help="points per Adam step (default 2^12)")
     p.add_argument("--lr", type=float, default=2e-3, help="refit learning rate (default 2e-3)")
     p.add_argument("--init-iters", type=int, default=1500, help="Adam steps of the initial fit (default 1500)")
     p.add_argument("--fd-resolution", type=int, default=65, help="grid solver nodes per axis (default 65)")
@@ -85,6 +87,8 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--snapshots", default="0,1,2,3,5", help="snapshot times in seconds")
     p.add_argument("--cache", type=Path, default=None,
                    help="folder of the cached initial fits and runs (default OUT/cache)")
+    p.add_argument("--overlay", type=Path, nargs="*", default=[],
+                   help="cached runs (.npz from a cache folder, any settings) drawn beside these runs")
     p.add_argument("--only", default=None,
                    help="compute only these neural runs (comma-separated keys such as ad@midpoint,\n"
                         "polyfit0.01@rk4; 'none' computes none); the others are read from the cache or\n"
@@ -105,6 +109,14 @@ def parse_args() -> argparse.Namespace:
         if name not in INTEGRATORS:
             p.error(f"--check-integrators: unknown integrator {name!r}; choose from {', '.join(INTEGRATORS)}")
     return args
+
+
+def sigma_rule(dt: float, scheme: Scheme) -> float | None:
+    """:func:`adv.stable_sigma` for the record (None where no candidate is stable)."""
+    try:
+        return adv.stable_sigma(dt, scheme)
+    except ValueError:
+        return None
 
 
 def run_key(method: str, sigma: float | None, integrator: str) -> str:
@@ -172,8 +184,10 @@ def plot(path: Path, runs: list[adv.AdvectionRun], ideal: list[adv.AdvectionRun]
                 img = run.snapshots.get(round(t, 6))
             if img is not None:
                 im = a.imshow(img.T, origin="lower", extent=(-1, 1, -1, 1), vmin=-0.3, vmax=1.2, cmap="viridis")
-            else:
+            elif run.crashed_at is not None and t >= run.crashed_at - 1e-9:
                 a.text(0.5, 0.5, "crashed", ha="center", va="center", transform=a.transAxes, color="tab:red")
+            else:
+                a.text(0.5, 0.5, "not run", ha="center", va="center", transform=a.transAxes, color="0.4")
             a.set_xticks([])
             a.set_yticks([])
             if i == 0:
@@ -234,7 +248,7 @@ def main() -> None:
     for fd in fds:
         print(f"{fd.name}: final MSE {fd.mse[-1]:.2e}", flush=True)
     ideal = [adv.spectral_ideal(s, steps=args.steps, dt=args.dt, scheme=Scheme(name, args.midpoint_iters), **pulse)
-             for s in args.sigmas for name in dict.fromkeys(["euler", *schemes])]
+             for s in args.sigmas for name in INTEGRATORS]
     plan = ([] if args.no_ad else [("ad", None, args.integrator)])
     plan += [("polyfit", s, name) for name in schemes for s in args.sigmas]
     only = None if args.only is None else {k.strip() for k in args.only.split(",") if k.strip()}
@@ -268,8 +282,13 @@ def main() -> None:
         print(f"  final MSE {run.mse[-1]:.2e}" + (f", crashed at t = {run.crashed_at:g} s" if run.crashed_at
                                                   else "") + f" ({run.seconds:.0f} s)", flush=True)
 
-    title = (f"dt={args.dt:g}, {args.steps} steps; refit: {args.iters} Adam steps on {args.points} points "
-             f"per fit (euler 1, midpoint {args.midpoint_iters}, rk4 4 fits per step); dotted: ideal schemes")
+    for path in args.overlay:
+        if not path.is_file():
+            raise HnfError(f"--overlay: no cached run {path}")
+        runs.append(load_run(path))
+        print(f"overlay {runs[-1].name}: read from {path}", flush=True)
+    title = (f"dt={args.dt:g}, {args.steps} steps; refit: {args.iters} Adam steps on {args.points} points per fit\n"
+             f"(euler 1, midpoint {args.midpoint_iters}, rk4 4 fits per step); dotted: ideal schemes (Fourier space)")
     plot(args.out / "advection.png", runs, ideal, fds, snap_times, title,
          lambda x, t: adv.analytic_solution(x, t, adv.VELOCITY, pulse["center"], pulse["std"]))
     metrics = {
@@ -278,7 +297,8 @@ def main() -> None:
                   "midpoint_fixed_point_iters": args.midpoint_iters, "check_integrators": args.check_integrators},
         "field_config": u0.config.to_dict(),
         "refit": {**refit.__dict__},
-        "polyfit": {"sigmas": args.sigmas, "k": args.k, "sampler": args.sampler},
+        "polyfit": {"sigmas": args.sigmas, "k": args.k, "sampler": args.sampler,
+                    "stability_rule_sigma": {name: sigma_rule(args.dt, scheme) for name, scheme in schemes.items()}},
         "initial_fit": init,
         "fd": [fd.summary() | {"resolution": args.fd_resolution, "courant": fd.info["courant"],
                                "integrator": fd.info["integrator"]} for fd in fds],

@@ -9,16 +9,20 @@ translated pulse ``u(x, t) = u_0(x - a t)`` (:func:`analytic_solution`); with th
 at least 3.5 standard deviations from the boundary up to t = 5 it differs from the bounded problem
 by less than 3e-3 at the boundary.
 
-Neural solver (the neural-spatial-representation scheme of INSR, Chen et al. 2023, with
-the paper's explicit integrator): the solution at step n is a 2D hybrid field ``u^n``.
-Forward Euler, ``u^{n+1}(x) = u^n(x) - dt a . grad u^n(x)``, is imposed by *refitting*
-the field at every step (:func:`advection_step`): a frozen copy of ``u^n`` gives the
-target at uniformly sampled points of the square, with ``grad u^n`` by autodiff or by
-the polynomial fit (``method``), and the field, warm-started from ``u^n``, is fitted
-to it by Adam together with ``u = 0`` at points of the boundary.
+Neural solver (the neural-spatial-representation scheme of INSR, Chen et al. 2023): the
+solution at step n is a 2D hybrid field ``u^n``. A time integrator
+(:mod:`hnf_cli.applications.integrators`: forward Euler, the paper's text,
+``u^{n+1}(x) = u^n(x) - dt a . grad u^n(x)``; the implicit midpoint rule, INSR's, by
+fixed-point iterations; RK4) is imposed by *refitting* the field (:func:`advection_step`):
+frozen copies of the step's states give targets at uniformly sampled points of the
+square, with ``grad`` by autodiff or by the polynomial fit (``method``), and a field,
+warm-started from the last state, is fitted to each target by Adam together with
+``u = 0`` at points of the boundary.
 
-Reference solver: first-order upwind finite differences with forward Euler on a
-uniform grid (:func:`fd_advection`), stable for ``dt (|a_x| + |a_y|) / h <= 1``.
+Reference solvers: first-order upwind finite differences on a uniform grid with the
+same integrators (:func:`fd_advection`; with forward Euler stable for
+``dt (|a_x| + |a_y|) / h <= 1``), and the ideal scheme in Fourier space
+(:func:`spectral_ideal`: the integrator with the exact gradient of the smoothed solution).
 
 Units: lengths in the square's units, time in seconds, ``dt`` in seconds, velocity in
 length per second. Points are ``(N, 2)`` tensors; fields map them to ``(N,)``.
