@@ -295,7 +295,7 @@ advection:
 
 ## advection-checks: the two checks of `make advection`: RK4 to t = 2 s (same field and
 ##   sigma), and sigma 0.01 / 0.02 on another pulse (centre (-0.5, -0.7), std 0.12, seed 1)
-##   to t = 1 s; into $(RUNS)/advection-rk4 and $(RUNS)/advection-sigma (about 40 minutes)
+##   to t = 1 s; into $(RUNS)/advection-rk4 and $(RUNS)/advection-sigma (over an hour on the shared CPU)
 advection-checks:
 	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python examples/advection.py --out $(RUNS)/advection-rk4 \
 	  --integrator rk4 --no-ad --check-integrators= --steps 40 --snapshots 0,1,2

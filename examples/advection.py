@@ -159,9 +159,11 @@ def plot(path: Path, runs: list[adv.AdvectionRun], ideal: list[adv.AdvectionRun]
     colors = {"euler": "tab:orange", "midpoint": "tab:blue", "rk4": "tab:green"}
     for fd, ls in zip(fds, ["-", "--"]):
         ax.semilogy(fd.times, fd.mse, color="k", lw=1.5, ls=ls, label=fd.name)
+    seen: dict[str, int] = {}
     for r in runs:
         color = "tab:red" if r.info.get("method") == "ad" else colors[r.info["integrator"]]
-        ax.semilogy(r.times, r.mse, color=color, lw=2.0, label=r.name)
+        nth = seen[color] = seen.get(color, -1) + 1  # a second run of one integrator: dashed, and so on
+        ax.semilogy(r.times, r.mse, color=color, lw=2.0, ls=["-", "--", "-."][nth % 3], label=r.name)
         if r.crashed_at is not None:
             last = max((j for j, m in enumerate(r.mse) if math.isfinite(m)), default=0)
             ax.plot([r.times[last]], [r.mse[last]], "x", color=color, ms=12, mew=3)
