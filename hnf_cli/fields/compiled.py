@@ -9,13 +9,15 @@ graph for every batch size, so the operators' last, shorter chunk costs nothing 
 
 Autodiff normals and GAD ask :meth:`CompiledField.no_grad_value_and_gradient` first: the
 field's spatial gradient in closed form (:meth:`HybridField.value_and_gradient`), compiled.
-Anything else that needs gradients (fine-tuning) runs the plain module: the wrapper only
-takes the compiled path when autograd is off, or neither the points nor the weights
-require gradients. ``training=True`` (``hnf train --compile``)
-also compiles forward passes that build a graph for one plain backward: a training step
-at 2^14 points measured 0.084 s compiled vs 0.225 s eager (one thread). torch.compile
-cannot differentiate twice, so double-backward losses (eikonal, fine-tuning) must call
-the plain module.
+Anything else that needs gradients runs the plain module: the wrapper only takes the
+compiled path when autograd is off, or neither the points nor the weights require
+gradients. ``training=True`` (``hnf train --compile``, ``hnf finetune --compile``) also
+compiles forward passes that build a graph for one plain backward: a training step at 2^14
+points measured 0.084 s compiled vs 0.225 s eager (one thread), and
+:meth:`CompiledField.value_and_gradient`, so that the losses on the gradient (eikonal,
+gradient matching: :func:`hnf_cli.training.losses.values_and_gradient`) train through a
+compiled first-order backward. torch.compile cannot differentiate twice: a double-backward
+loss must call the plain module.
 """
 
 from __future__ import annotations
@@ -82,6 +84,29 @@ class CompiledField(nn.Module):
         except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back to autograd, same results
             self._give_up(exc)
             return None
+
+    def value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The field's values and spatial gradients (:meth:`HybridField.value_and_gradient`),
+        compiled where :meth:`forward` would be (no graph needed, or ``training=True``: a loss on
+        the gradient then trains through a compiled first-order backward). A module without a
+        closed form gets autograd's gradient (``create_graph=True``), a failed compilation the
+        plain module's closed form."""
+        closed_form = getattr(self.field, "value_and_gradient", None)
+        if closed_form is None:
+            x = points.detach().requires_grad_(True)
+            with torch.enable_grad():
+                values = self.field(x)
+                (grad,) = torch.autograd.grad(values.sum(), x, create_graph=True)
+            return values, grad
+        if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2:
+            return closed_form(points)
+        if self._compiled_gradient is None:
+            self._compiled_gradient = torch.compile(closed_form, dynamic=True)
+        try:
+            return self._compiled_gradient(points.detach().clone())
+        except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, same results
+            self._give_up(exc)
+            return closed_form(points)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2:

@@ -52,11 +52,7 @@ class GatherRows(torch.autograd.Function):
     def forward(ctx, table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(index)
         ctx.rows = table.shape[0]
-        if _pairs_as_complex(table):
-            # two float32 features move as one 8-byte element (measured 1.5x faster)
-            rows = torch.view_as_complex(table).index_select(0, index.reshape(-1))
-            return torch.view_as_real(rows).reshape(*index.shape, 2)
-        return torch.nn.functional.embedding(index, table)
+        return _gather(table, index)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
@@ -70,12 +66,9 @@ class ScatterRows(torch.autograd.Function):
     @staticmethod
     def forward(ctx, values: torch.Tensor, index: torch.Tensor, rows: int) -> torch.Tensor:
         ctx.save_for_backward(index)
-        flat = values.reshape(-1, values.shape[-1])
-        if _pairs_as_complex(flat):
-            out = torch.zeros(rows, dtype=torch.complex64, device=values.device)
-            out.index_add_(0, index.reshape(-1), torch.view_as_complex(flat.contiguous()))
-            return torch.view_as_real(out)
-        return values.new_zeros(rows, values.shape[-1]).index_add_(0, index.reshape(-1), flat)
+        out = values.new_zeros(rows, values.shape[-1])
+        _scatter_into(out, index, values)
+        return out
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
@@ -163,6 +156,120 @@ def interpolate_grid(table: torch.Tensor, coords: torch.Tensor, resolution: int,
     return torch.bmm(weights.unsqueeze(1), feats).squeeze(1)
 
 
+def corner_value_and_slopes(feats: torch.Tensor, frac: torch.Tensor, resolution: int) -> torch.Tensor:
+    """Multilinear interpolation of a cell's corner features and its derivative along each axis.
+
+    feats : (N, 2^d, F) corner features in corner order (:func:`combine_axes`); frac : (N, d)
+    offsets in the cell. Returns (N, d + 1, F): row 0 the interpolated features, row 1 + i their
+    derivative with respect to x_i (``d t_i / d x_i = resolution / 2``).
+
+    The 2^d weights are never formed: the corners are reduced axis by axis (axis 0 first),
+    each step ``lerp = S0 + t (S1 - S0)`` for every row carried so far and, for the new
+    axis, the derivative row ``resolution / 2 (S1 - S0)`` of the value row. That is ~5
+    elementwise ops per axis instead of (d + 1) products of 2^d weights and a batched
+    product (profiled: those made up most of an eikonal step).
+    """
+    n, _, f = feats.shape
+    d = frac.shape[-1]
+    rows = feats.reshape(n, 1, *([2] * d), f)
+    slope = 0.5 * resolution
+    for axis in range(d):  # axis 0 is the last of the 2-wide dimensions
+        low, high = rows.select(-2, 0), rows.select(-2, 1)
+        diff = high - low
+        t = frac[:, axis].to(feats.dtype).reshape(n, *([1] * (diff.dim() - 1)))
+        rows = torch.cat([low + t * diff, slope * diff[:, :1]], dim=1)
+    return rows.reshape(n, d + 1, f)
+
+
+def corner_value_and_slopes_transpose(grad: torch.Tensor, frac: torch.Tensor, resolution: int) -> torch.Tensor:
+    """The transpose of :func:`corner_value_and_slopes` (linear in the features): the gradient
+    (N, d + 1, F) of its output mapped back to the corners, (N, 2^d, F)."""
+    n, r, f = grad.shape
+    d = r - 1
+    slope = 0.5 * resolution
+    rows = grad
+    for axis in range(d - 1, -1, -1):
+        k = rows.shape[1] - 1
+        carried, new = rows[:, :k], rows[:, k:]  # the rows that were lerped, the derivative row
+        t = frac[:, axis].to(grad.dtype).reshape(n, *([1] * (carried.dim() - 1)))
+        high = t * carried
+        low = carried - high
+        edge = slope * new
+        low = torch.cat([low[:, :1] - edge, low[:, 1:]], dim=1)
+        high = torch.cat([high[:, :1] + edge, high[:, 1:]], dim=1)
+        rows = torch.stack([low, high], dim=-2)
+    return rows.reshape(n, 2**d, f)
+
+
+class GridValueAndSlopes(torch.autograd.Function):
+    """All levels' features and their spatial derivatives, (N, d + 1, L*F), with a hand-written
+    backward to the tables only (the points must not require gradients).
+
+    Autograd through the composed ops of :func:`interpolate_grid_with_gradient` records the
+    weight products, the gather and the corner sum of every level; the first-order backward of
+    a loss on the gradient then spent most of its time in those records (profiled, default ngp
+    field, 2^14 points, one thread). Here the forward keeps only each level's corner rows and
+    weights, and the backward is, per level, one ``bmm`` (weights^T times the incoming
+    gradient) and one ``index_add_`` into a single zeroed buffer that holds every table's
+    gradient (one fill instead of one per level).
+    """
+
+    @staticmethod
+    def forward(ctx, points: torch.Tensor, resolutions: tuple[int, ...], sizes: tuple[int | None, ...],
+                *tables: torch.Tensor) -> torch.Tensor:
+        outs, saved = [], []
+        for table, res, size in zip(tables, resolutions, sizes):
+            corner, frac = grid_corners(points, res)
+            index = corner_indices(corner, res, size).long()
+            outs.append(corner_value_and_slopes(_gather(table, index), frac, res))
+            saved += [index, frac]
+        ctx.save_for_backward(*saved)
+        ctx.rows = [t.shape[0] for t in tables]
+        ctx.resolutions = resolutions
+        return torch.cat(outs, dim=-1)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        saved = ctx.saved_tensors
+        features = grad.shape[-1] // len(ctx.rows)
+        # eager: one zeroed buffer for all tables; compiled: one per table (in-place adds into
+        # views of one buffer would become a copy of the whole buffer per level there)
+        compiling = torch.compiler.is_compiling()
+        buffer = None if compiling else grad.new_zeros(sum(ctx.rows), features)
+        grads, start = [], 0
+        for level, rows in enumerate(ctx.rows):
+            index, frac = saved[2 * level], saved[2 * level + 1]
+            part = grad[..., level * features:(level + 1) * features]
+            per_corner = corner_value_and_slopes_transpose(part, frac, ctx.resolutions[level])  # (N, 2^d, F)
+            if compiling:
+                grads.append(grad.new_zeros(rows, features).index_add(0, index.reshape(-1),
+                                                                       per_corner.reshape(-1, features)))
+            else:
+                target = buffer[start:start + rows]
+                _scatter_into(target, index, per_corner)
+                grads.append(target)
+            start += rows
+        return (None, None, None, *grads)
+
+
+def _gather(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``table[index]``: (rows, F), (...) -> (..., F); two float32 features move as one
+    complex64 element (measured 1.5x faster)."""
+    if _pairs_as_complex(table):
+        rows = torch.view_as_complex(table).index_select(0, index.reshape(-1))
+        return torch.view_as_real(rows).reshape(*index.shape, 2)
+    return torch.nn.functional.embedding(index, table)
+
+
+def _scatter_into(target: torch.Tensor, index: torch.Tensor, values: torch.Tensor) -> None:
+    """``target[index] += values`` with repeats summed: (rows, F), (...), (..., F)."""
+    flat = values.reshape(-1, values.shape[-1])
+    if _pairs_as_complex(target) and _pairs_as_complex(flat.contiguous()):
+        torch.view_as_complex(target).index_add_(0, index.reshape(-1), torch.view_as_complex(flat.contiguous()))
+    else:
+        target.index_add_(0, index.reshape(-1), flat)
+
+
 def interpolate_grid_with_gradient(table: torch.Tensor, coords: torch.Tensor, resolution: int,
                                    table_size: int | None) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`interpolate_grid` and its derivative with respect to ``coords``, in closed form.
@@ -177,20 +284,7 @@ def interpolate_grid_with_gradient(table: torch.Tensor, coords: torch.Tensor, re
     """
     corner, frac = grid_corners(coords, resolution)
     index = corner_indices(corner, resolution, table_size)
-    feats = GatherRows.apply(table, index.long())  # (N, 2^d, F)
-    factors = torch.stack([1.0 - frac, frac], dim=-1).to(table.dtype)  # (N, d, 2)
-    slope = torch.tensor([-0.5 * resolution, 0.5 * resolution], dtype=table.dtype, device=coords.device)
-    d = coords.shape[-1]
-    # the weights and, per axis, the weights with that axis's factor differentiated: (d + 1, N, 2^d)
-    variants = [factors] + [torch.cat([factors[:, :i], slope.expand(len(frac), 1, 2), factors[:, i + 1:]], dim=1)
-                            for i in range(d)]
-    weights = torch.stack([combine_axes(v, "*") for v in variants], dim=1)  # (N, d + 1, 2^d)
-    if torch.compiler.is_compiling():  # no bmm under compile: see weighted_corner_sum
-        both = weights[:, :, 0:1] * feats[:, 0:1]
-        for c in range(1, feats.shape[1]):
-            both = both + weights[:, :, c:c + 1] * feats[:, c:c + 1]
-    else:
-        both = torch.bmm(weights, feats)  # (N, d + 1, F)
+    both = corner_value_and_slopes(GatherRows.apply(table, index.long()), frac, resolution)  # (N, d + 1, F)
     return both[:, 0], both[:, 1:]
 
 
@@ -234,9 +328,18 @@ class MultiResolutionGrid(nn.Module):
 
     def forward_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Features (N, L*F) and their gradients with respect to the points (N, m, L*F)."""
-        parts = [interpolate_grid_with_gradient(table, points, res, size)
-                 for table, res, size in zip(self.tables, self.resolutions, self.table_sizes)]
-        return torch.cat([v for v, _ in parts], dim=-1), torch.cat([g for _, g in parts], dim=-1)
+        stacked = self.value_and_slopes(points)
+        return stacked[:, 0], stacked[:, 1:]
+
+    def value_and_slopes(self, points: torch.Tensor) -> torch.Tensor:
+        """Features and their derivatives stacked, (N, m + 1, L*F) (row 0 the features, row
+        1 + i their derivative along x_i). Differentiable in the tables by
+        :class:`GridValueAndSlopes`; in the points too (for Hessians) when they require it."""
+        if points.requires_grad and torch.is_grad_enabled():
+            parts = [interpolate_grid_with_gradient(table, points, res, size)
+                     for table, res, size in zip(self.tables, self.resolutions, self.table_sizes)]
+            return torch.cat([torch.cat([v.unsqueeze(1), g], dim=1) for v, g in parts], dim=-1)
+        return GridValueAndSlopes.apply(points, tuple(self.resolutions), tuple(self.table_sizes), *self.tables)
 
 
 class TriPlane(nn.Module):
@@ -273,6 +376,11 @@ class TriPlane(nn.Module):
             for j, axis in enumerate(axes):
                 rows[axis] = grad[:, j] if rows[axis] is None else rows[axis] + grad[:, j]
         return value, torch.stack(rows, dim=1)
+
+    def value_and_slopes(self, points: torch.Tensor) -> torch.Tensor:
+        """Features and their derivatives stacked, (N, m + 1, F) (row 0 the features)."""
+        value, grad = self.forward_with_gradient(points)
+        return torch.cat([value.unsqueeze(1), grad], dim=1)
 
 
 def grid_tables(config: FieldConfig) -> list[tuple[int, bool]]:

@@ -35,7 +35,7 @@ class HybridField(nn.Module):
     def value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Values and spatial gradients, computed forward (no autograd through the points).
 
-        The encoding's Jacobian comes in closed form (:meth:`forward_with_gradient`), and the
+        The encoding's Jacobian comes in closed form (``encoding.value_and_slopes``), and the
         MLP carries it forward layer by layer (``J <- W J``, zeroed where a ReLU is off), so
         the result equals ``torch.autograd.grad`` to float32 rounding, and a loss on the
         gradient needs only a first-order backward.
@@ -52,15 +52,18 @@ class HybridField(nn.Module):
         >>> bool(torch.allclose(grad, ad, atol=1e-6)), value.shape, grad.shape
         (True, torch.Size([5]), torch.Size([5, 3]))
         """
-        z, grad = self.encoding.forward_with_gradient(points)  # (N, C), (N, m, C)
+        # row 0: the features; row 1 + i: their derivative along x_i. Values and derivatives
+        # go through each layer as one GEMM over N * (m + 1) rows; the bias only moves row 0.
+        h = self.encoding.value_and_slopes(points)  # (N, m + 1, C)
+        m = h.shape[1] - 1
         for layer in self.mlp:
             if isinstance(layer, nn.Linear):
-                z = layer(z)
-                grad = grad @ layer.weight.T  # (N, m, in) @ (in, out): one GEMM over N * m rows
-            else:  # ReLU
-                on = z > 0
-                z = z * on
-                grad = grad * on.unsqueeze(1)
+                h = h @ layer.weight.T
+                if layer.bias is not None:
+                    h = h + torch.cat([layer.bias.unsqueeze(0), layer.bias.new_zeros(m, layer.bias.shape[0])])
+            else:  # ReLU: a derivative row is zeroed where the unit is off
+                h = h * (h[:, :1] > 0)
+        z, grad = h[:, 0], h[:, 1:]
         if self.config.out_dim == 1:
             return z.squeeze(-1), grad.squeeze(-1)
         return z, grad.transpose(1, 2)

@@ -45,13 +45,22 @@ def _check_count(value: int, name: str) -> int:
 def _ad_kernel(field: Field, x: torch.Tensor, create_graph: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """AD gradient at ``x`` (must require grad): returns (values (n,), grad (n, m)).
 
-    A field that offers ``no_grad_value_and_gradient`` (a compiled hnf field: the gradient in
-    closed form, equal to autograd's to float32 rounding) is asked first when no graph is kept.
+    When no graph is kept, an hnf field's closed-form gradient is asked first (equal to
+    autograd's to float32 rounding): ``no_grad_value_and_gradient`` of a compiled field, else
+    ``value_and_gradient`` under ``torch.no_grad`` (eager: no autograd graph to record, about
+    2x faster than a backward on the default ngp field). A vector field, or a field whose
+    compilation failed, goes through autograd as before.
     """
-    fast = getattr(field, "no_grad_value_and_gradient", None) if not create_graph else None
-    result = fast(x) if fast is not None else None
-    if result is not None:
-        return _scalar(result[0], x.shape[0]), result[1]
+    if not create_graph:
+        result = None
+        fast = getattr(field, "no_grad_value_and_gradient", None)
+        if fast is not None:
+            result = fast(x)
+        if result is None and hasattr(field, "value_and_gradient"):
+            with torch.no_grad():
+                result = field.value_and_gradient(x.detach())
+        if result is not None and result[1].shape == x.shape:
+            return _scalar(result[0], x.shape[0]), result[1]
     y = _scalar(field(x), x.shape[0])
     (g,) = torch.autograd.grad(y.sum(), x, create_graph=create_graph)
     return y, g

@@ -376,7 +376,7 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
                   device: torch.device, progress: ProgressFn | None, status: StatusFn | None,
                   resume: dict[str, Any] | None = None,
                   save: Callable[[dict[str, Any]], None] | None = None, save_every: int = 0,
-                  evaluator: torch.nn.Module | None = None
+                  evaluator: torch.nn.Module | None = None, compile_steps: bool = False
                   ) -> tuple[MemberSummary, torch.nn.Module | None]:
     evaluator = frozen if evaluator is None else evaluator  # M's gradient-free evaluations
     clock = time.perf_counter()
@@ -386,6 +386,11 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
                                     sampler=config.sampler, seed=config.seed)
     targets_seconds = time.perf_counter() - clock
     model = copy.deepcopy(frozen).requires_grad_(True).train()
+    trained: torch.nn.Module = model  # what the loss calls: compiled (first-order backward) or the module
+    if compile_steps:
+        from hnf_cli.fields.compiled import compile_field
+
+        trained = compile_field(model, training=True)
     optimizer = make_adam(list(model.parameters()), config.lr, device)
     decay = 1.0 if config.lr_final is None else (config.lr_final / config.lr) ** (1.0 / max(config.steps - 1, 1))
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
@@ -414,13 +419,13 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         tick = time.perf_counter()
         idx = torch.randint(len(pool), (config.batch,), generator=generator, device=device)
         batch = pool[idx]
-        total, v_term, g_term = gradient_matching_loss(model, batch, values[idx], grads[idx], config.lam)
+        total, v_term, g_term = gradient_matching_loss(trained, batch, values[idx], grads[idx], config.lam)
         if config.fresh_consistency > 0:
             noise = torch.randn(batch.shape, generator=generator, device=device)
             fresh = (batch + config.fresh_consistency * noise).clamp(-1, 1)
             with torch.no_grad():
                 anchor = evaluator(fresh).reshape(-1)
-            total = total + torch.mean((model(fresh).reshape(-1) - anchor) ** 2)
+            total = total + torch.mean((trained(fresh).reshape(-1) - anchor) ** 2)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
@@ -496,8 +501,9 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         kept in it; the pool, selection set and targets are recomputed from the seed.
     compile_field
         Evaluate M through ``torch.compile`` for the pool, the targets and the judge
-        (:func:`~hnf_cli.fields.compiled.compile_field`; the members' double-backward
-        steps cannot be compiled). Same results to float32 rounding.
+        (:func:`~hnf_cli.fields.compiled.compile_field`), and run the members' steps compiled
+        too (the gradient-matching loss takes the closed-form gradient, so its backward is a
+        first-order one). Same results to float32 rounding.
 
     Returns
     -------
@@ -569,7 +575,7 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         summary, model = _train_member(frozen, index, value, pool, selection, curve_start, config, device,
                                        progress, status, resume=resume,
                                        save=saver if state_path is not None else None, save_every=save_every,
-                                       evaluator=evaluator)
+                                       evaluator=evaluator, compile_steps=compile_field)
         members.append(summary)
         if model is not None and (best_index < 0 or summary.error < members[best_index].error):
             best_index, best_field = index, model

@@ -5,10 +5,13 @@ field (any callable mapping points ``(N, m)`` to values ``(N,)`` or ``(N, 1)``) 
 tensors, and returns scalar tensors that stay attached to the field's parameters, so
 ``loss.backward()`` trains the field.  Nothing here keeps state or touches an optimiser.
 
-Losses on autodiff gradients (:func:`gradient_matching_loss`, :func:`eikonal_loss`)
-differentiate through the gradient (``create_graph=True``): their backward pass is a
-double backward through the field.  :func:`fd_eikonal_loss` uses central differences
-instead (Neuralangelo's variant): 2m extra forward evaluations and a plain backward.
+Losses on autodiff gradients (:func:`gradient_matching_loss`, :func:`eikonal_loss`) take
+the gradient from the field's ``value_and_gradient`` where it has one (hnf fields: the
+spatial gradient in closed form, equal to autograd's to float32 rounding), so their
+backward is a first-order one that ``torch.compile`` can take; any other callable is
+differentiated by autograd with ``create_graph=True`` (a double backward).
+:func:`fd_eikonal_loss` uses central differences instead (Neuralangelo's variant): 2m extra
+forward evaluations and a plain backward.
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ from hnf_cli.errors import HnfUsageError
 
 Field = Callable[[torch.Tensor], torch.Tensor]
 
-__all__ = ["eikonal_loss", "fd_eikonal_loss", "gradient_matching_loss", "sdf_mse"]
+__all__ = ["eikonal_loss", "eikonal_term", "fd_eikonal_loss", "gradient_matching_loss", "sdf_mse",
+           "values_and_gradient"]
 
 _NORM_FLOOR = 1e-12  # keeps sqrt differentiable at a zero gradient
 
@@ -49,6 +53,42 @@ def _ad_values_and_gradient(field: Field, points: torch.Tensor) -> tuple[torch.T
         y = _scalar_values(field(x), x.shape[0])
         (grad,) = torch.autograd.grad(y.sum(), x, create_graph=True)
     return y, grad
+
+
+def values_and_gradient(field: Field, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Values ``(N,)`` and spatial gradient ``(N, m)`` at ``points``, both differentiable
+    with respect to the field's parameters.
+
+    Through ``field.value_and_gradient`` when the field has one (closed form: a loss on the
+    gradient then needs a first-order backward only, and a compiled field compiles it);
+    otherwise by autograd with ``create_graph=True`` (double backward). The points are
+    treated as constants either way.
+
+    >>> import torch
+    >>> from hnf_cli.fields import FieldConfig, HybridField
+    >>> field = HybridField(FieldConfig(levels=4, log2_table_size=10, max_res=64))
+    >>> x = torch.rand(8, 3) * 2 - 1
+    >>> values, grad = values_and_gradient(field, x)
+    >>> ad = values_and_gradient(lambda p: field(p), x)[1]   # a plain callable: autograd
+    >>> bool(torch.allclose(grad, ad, atol=1e-6)), grad.requires_grad
+    (True, True)
+    """
+    closed_form = getattr(field, "value_and_gradient", None)
+    if closed_form is None:
+        return _ad_values_and_gradient(field, points)
+    _check_points(points)
+    with torch.enable_grad():
+        values, grad = closed_form(points.detach())
+    values = _scalar_values(values, points.shape[0])
+    if grad.shape != points.shape:
+        raise HnfUsageError(f"expected a scalar field's gradient of shape {tuple(points.shape)}, "
+                            f"got {tuple(grad.shape)}")
+    return values, grad
+
+
+def eikonal_term(grad: torch.Tensor) -> torch.Tensor:
+    """``mean (||grad|| - 1)^2`` of gradients ``(N, m)`` (0 for an exact SDF's)."""
+    return torch.mean((_safe_norm(grad) - 1.0) ** 2)
 
 
 def _safe_norm(v: torch.Tensor) -> torch.Tensor:
@@ -98,10 +138,11 @@ def gradient_matching_loss(field: Field, points: torch.Tensor, target_values: to
     -------
     tuple of torch.Tensor
         ``(total, value_term, gradient_term)``, scalars; ``total`` is differentiable
-        w.r.t. the field's parameters (double backward through the AD gradient), the
-        two terms are the unweighted means (attached too; detach them for logging).
+        w.r.t. the field's parameters (through :func:`values_and_gradient`: a first-order
+        backward for hnf fields, a double backward otherwise), the two terms are the
+        unweighted means (attached too; detach them for logging).
     """
-    values, grad = _ad_values_and_gradient(field, points)
+    values, grad = values_and_gradient(field, points)
     if target_gradients.shape != grad.shape:
         raise HnfUsageError(f"target gradients must have shape {tuple(grad.shape)}, "
                             f"got {tuple(target_gradients.shape)}")
@@ -124,10 +165,9 @@ def eikonal_loss(field: Field, points: torch.Tensor) -> torch.Tensor:
     -------
     torch.Tensor
         Scalar ``mean (||grad_AD F(x)|| - 1)^2`` (0 for an exact SDF), differentiable
-        w.r.t. the field's parameters (``create_graph=True``).
+        w.r.t. the field's parameters (see :func:`values_and_gradient`).
     """
-    _, grad = _ad_values_and_gradient(field, points)
-    return torch.mean((_safe_norm(grad) - 1.0) ** 2)
+    return eikonal_term(values_and_gradient(field, points)[1])
 
 
 def fd_eikonal_loss(field: Field, points: torch.Tensor, h: float) -> torch.Tensor:

@@ -158,11 +158,19 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
     (0: never); see :mod:`hnf_cli.training.resume`. The caller deletes it once the
     result is saved.
 
-    ``compile_steps`` runs the MSE and FD-eikonal forward passes through ``torch.compile``
+    ``compile_steps`` runs the forward passes through ``torch.compile``
     (:func:`~hnf_cli.fields.compiled.compile_field`; about 2.7x faster steps on a CPU after
-    a ~20 s compilation); the double-backward terms stay eager.
+    a ~20 s compilation), the losses on the gradient (eikonal, gradient matching) included:
+    they take the closed-form gradient (:func:`~hnf_cli.training.losses.values_and_gradient`)
+    and need only a first-order backward.
     """
-    from hnf_cli.training.losses import eikonal_loss, fd_eikonal_loss, gradient_matching_loss, sdf_mse
+    from hnf_cli.training.losses import (
+        eikonal_term,
+        fd_eikonal_loss,
+        gradient_matching_loss,
+        sdf_mse,
+        values_and_gradient,
+    )
     from hnf_cli.training.resume import check_resumed_weights, load_resume_state, save_resume_state
 
     config = config.validated()
@@ -204,18 +212,23 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
         if config.reg_from_step is not None and step == config.reg_from_step:
             reg = _regularisation_targets(field, pool, config)
         parts: dict[str, torch.Tensor] = {}
+        grad: torch.Tensor | None = None  # the batch's spatial gradient, where a loss needs it
         if reg is None:
             idx = torch.randint(len(pool.points), (config.batch,), generator=generator, device=device)
             points = pool.points[idx]
-            parts["mse"] = sdf_mse(forward(points), pool.sdf[idx])
+            if config.eikonal > 0:  # values and gradient in one closed-form pass
+                values, grad = values_and_gradient(forward, points)
+            else:
+                values = forward(points)
+            parts["mse"] = sdf_mse(values, pool.sdf[idx])
             loss = parts["mse"]
         else:
             idx = torch.randint(len(reg.points), (config.batch,), generator=generator, device=device)
             points = reg.points[idx]
             loss, parts["consistency"], parts["gradient"] = gradient_matching_loss(
-                field, points, reg.values[idx], reg.gradients[idx], config.reg_lambda)
+                forward, points, reg.values[idx], reg.gradients[idx], config.reg_lambda)
         if config.eikonal > 0:
-            parts["eikonal"] = eikonal_loss(field, points)
+            parts["eikonal"] = eikonal_term(values_and_gradient(forward, points)[1] if grad is None else grad)
             loss = loss + config.eikonal * parts["eikonal"]
         if config.fd_eikonal > 0:
             parts["fd_eikonal"] = fd_eikonal_loss(forward, points, config.fd_h)
