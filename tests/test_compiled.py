@@ -116,3 +116,42 @@ def test_compiled_training_follows_the_eager_run():
     x = _points(500)
     with torch.no_grad():
         torch.testing.assert_close(comp(x), eager(x), rtol=0, atol=2e-3)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")
+def test_compiled_graphs_are_cached_under_the_hnf_cache(tmp_path, monkeypatch):
+    # a second run loads the graph from disk: inductor's cache lives under $HNF_CACHE_DIR/inductor
+    from hnf_cli.fields.compiled import graph_cache_dir
+
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
+    monkeypatch.setenv("HNF_CACHE_DIR", str(tmp_path))
+    assert graph_cache_dir() == tmp_path / "inductor"
+    wrapped = compile_field(_field("dense"))
+    with torch.no_grad():
+        wrapped(_points(100))
+    if wrapped.fallback_reason is not None:
+        pytest.skip(f"torch.compile is unavailable here: {wrapped.fallback_reason}")
+    import os
+
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "inductor")
+    assert any((tmp_path / "inductor").rglob("*")), "nothing was written to the graph cache"
+
+
+def test_automatic_compile_needs_a_working_compiler(monkeypatch):
+    from hnf_cli.fields import compiled
+    from hnf_cli.jobs.common import COMPILE_BREAK_EVEN, compile_wanted
+
+    compiled.compiler_available.cache_clear()
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    try:
+        assert compiled.compiler_available() is False
+        assert compile_wanted(None, 10 * COMPILE_BREAK_EVEN) is False  # auto: no compiler, no compile
+        assert compile_wanted(True, 1) is True  # --compile forces (and falls back with a warning)
+        assert compile_wanted(None, 1) is False
+    finally:
+        compiled.compiler_available.cache_clear()
+    monkeypatch.setenv("CXX", "false")  # found, but builds nothing
+    try:
+        assert compiled.compiler_available() is False
+    finally:
+        compiled.compiler_available.cache_clear()

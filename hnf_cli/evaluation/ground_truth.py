@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import warnings
 from pathlib import Path
 from typing import Any
@@ -215,12 +214,9 @@ def default_cache_dir() -> Path:
     all hnf caches), else ``$XDG_CACHE_HOME/hnf/ground_truth``, else
     ``~/.cache/hnf/ground_truth``.
     """
-    root = os.environ.get("HNF_CACHE_DIR")
-    if root:
-        return Path(root).expanduser() / "ground_truth"
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg).expanduser() if xdg else Path.home() / ".cache"
-    return base / "hnf" / "ground_truth"
+    from hnf_cli.io.cache import cache_root
+
+    return cache_root() / "ground_truth"
 
 
 def load_mesh_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

@@ -4,7 +4,8 @@ The sampling operators (polynomial fit, GAD, FD, SFD) spend almost all their tim
 evaluating the field without gradients, so compiling that forward pass is the largest
 single speed lever on a CPU. Measured on the bunny NGP field, one thread, 2^16 points:
 eager 0.29 s, compiled 0.07 s (4.1x), after a one-off compilation of about 20 s
-(a few seconds once inductor's on-disk cache is warm). ``dynamic=True`` compiles one
+(a few seconds once inductor's on-disk cache is warm: kept under the hnf cache root,
+:func:`graph_cache_dir`, so a second run skips most of it). ``dynamic=True`` compiles one
 graph for every batch size, so the operators' last, shorter chunk costs nothing extra.
 
 Autodiff normals and GAD ask :meth:`CompiledField.no_grad_value_and_gradient` first: the
@@ -22,13 +23,65 @@ loss must call the plain module.
 
 from __future__ import annotations
 
+import functools
+import os
+import shutil
+import subprocess
+import tempfile
 import warnings
+from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-__all__ = ["CompiledField", "compile_field"]
+__all__ = ["CompiledField", "compile_field", "compiler_available", "graph_cache_dir"]
+
+
+def graph_cache_dir() -> Path:
+    """Where inductor keeps compiled graphs: ``$TORCHINDUCTOR_CACHE_DIR`` when set, else
+    ``inductor`` under the hnf cache root (:func:`hnf_cli.io.cache.cache_root`)."""
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    from hnf_cli.io.cache import cache_root
+
+    given = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    # inductor writes its own default (a temporary folder) into the variable once it has looked
+    if given and os.path.abspath(given) != os.path.abspath(default_cache_dir()):
+        return Path(given).expanduser()
+    return cache_root() / "inductor"
+
+
+def _use_graph_cache() -> None:
+    """Point inductor's on-disk caches (FX graph cache, generated kernels) at
+    :func:`graph_cache_dir`, so a second run loads the graphs instead of compiling them again
+    (inductor reads the variable whenever it looks for its cache)."""
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(graph_cache_dir())
+    import torch._inductor.config
+
+    torch._inductor.config.fx_graph_cache = True
+
+
+@functools.cache
+def compiler_available() -> bool:
+    """Whether a C++ compiler that inductor can use (``$CXX``, else ``c++``/``g++``/``clang++``)
+    builds a trivial program here: the condition of the automatic ``--compile``. Checked once
+    per process (about 0.1-0.5 s)."""
+    candidates = [os.environ["CXX"]] if os.environ.get("CXX") else ["c++", "g++", "clang++"]
+    for name in candidates:
+        path = shutil.which(name)
+        if path is None:
+            continue
+        with tempfile.TemporaryDirectory() as folder:
+            try:
+                done = subprocess.run([path, "-x", "c++", "-", "-o", str(Path(folder) / "probe")],
+                                      input="int main() { return 0; }\n", capture_output=True, text=True,
+                                      timeout=60, check=False)
+            except (OSError, subprocess.SubprocessError):
+                continue
+            if done.returncode == 0:
+                return True
+    return False
 
 
 class CompiledField(nn.Module):
@@ -77,6 +130,7 @@ class CompiledField(nn.Module):
         if self.fallback_reason is not None or not hasattr(self.field, "value_and_gradient") or len(points) < 2:
             return None
         if self._compiled_gradient is None:
+            _use_graph_cache()
             self._compiled_gradient = torch.compile(self.field.value_and_gradient, dynamic=True)
         try:
             with torch.no_grad():
@@ -101,6 +155,7 @@ class CompiledField(nn.Module):
         if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2:
             return closed_form(points)
         if self._compiled_gradient is None:
+            _use_graph_cache()
             self._compiled_gradient = torch.compile(closed_form, dynamic=True)
         try:
             return self._compiled_gradient(points.detach().clone())
@@ -112,6 +167,7 @@ class CompiledField(nn.Module):
         if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2:
             return self.field(points)
         if self._compiled is None:
+            _use_graph_cache()
             self._compiled = torch.compile(self.field, dynamic=True)
         if points._is_view():
             # dynamo guards on a view's base size: a chunk sliced from a larger tensor after a

@@ -112,8 +112,15 @@ a few seconds from inductor's disk cache; measured in docs/commands.md)."""
 
 def compile_wanted(compile_field: bool | None, evaluations: int) -> bool:
     """``--compile`` / ``--no-compile`` as given, else (None, the default) whether a job of about
-    ``evaluations`` field evaluations is above :data:`COMPILE_BREAK_EVEN`."""
-    return evaluations > COMPILE_BREAK_EVEN if compile_field is None else bool(compile_field)
+    ``evaluations`` field evaluations is above :data:`COMPILE_BREAK_EVEN` and a working C++
+    compiler is found (:func:`~hnf_cli.fields.compiled.compiler_available`)."""
+    if compile_field is not None:
+        return bool(compile_field)
+    if evaluations <= COMPILE_BREAK_EVEN:
+        return False
+    from hnf_cli.fields.compiled import compiler_available
+
+    return compiler_available()
 
 
 def evaluations_per_point(method: str, *, k: int, samples: int = 1, dim: int = 3,
