@@ -72,6 +72,7 @@ BENCH_E2E_DEP       := $(BENCH_CKPT_DEP)
 BENCH_COMPILE_OPTS  := --quick --n 4096 --points 4096 --repeats 3 --workdir $(RUNS)/bench-compile-quick
 BENCH_MESH_OPTS     := --quick --resolution 64 --large 0 --workdir $(RUNS)/bench-mesh-quick
 BENCH_SUMMARY_OPTS  := --quick
+BENCH_GRADIENTS_OPTS := --quick --points 2048 --repeats 1 --gad-queries 128 --gad-k 16
 else
 BENCH_RESULTS       := benchmarks/results
 BENCH_FIELDS        := $(BENCH_PY) benchmarks/bench_fields.py
@@ -84,11 +85,13 @@ BENCH_E2E_DEP       :=
 BENCH_COMPILE_OPTS  := --workdir $(RUNS)/bench-compile
 BENCH_MESH_OPTS     := --workdir $(RUNS)/bench-mesh
 BENCH_SUMMARY_OPTS  :=
+BENCH_GRADIENTS_OPTS :=
 endif
 
 .PHONY: bench-samples bench-memory bench-end-to-end bench-compile bench-mesh bench-summary
+.PHONY: bench-gradients bench-gpu
 
-bench: bench-fields bench-operators bench-samples bench-memory bench-end-to-end bench-compile bench-mesh
+bench: bench-fields bench-operators bench-samples bench-memory bench-end-to-end bench-compile bench-mesh bench-gradients
 	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)
 
 ## bench-fields: part of make bench: field evaluation, training and fine-tuning steps vs the reference field
@@ -129,6 +132,18 @@ bench-compile: $(BENCH_CKPT_DEP)
 bench-mesh: $(BENCH_CKPT_DEP)
 	@mkdir -p $(BENCH_RESULTS)
 	$(BIN)/python benchmarks/bench_mesh.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) --out $(BENCH_RESULTS)/mesh $(BENCH_MESH_OPTS)
+
+## bench-gradients: part of make bench, one thread: fine-tuning, eikonal and GAD steps against their
+## references and a pure-PyTorch batched hash encoding; compiled forward against a gather floor
+bench-gradients:
+	@mkdir -p $(BENCH_RESULTS)
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python benchmarks/bench_gradients.py --out $(BENCH_RESULTS)/gradients $(BENCH_GRADIENTS_OPTS)
+
+## bench-gpu: one prepared script on --device cuda (forward, training and fine-tuning steps, normals
+## at 2^20 points, eager and compiled); skips with one line, exit 0, where there is no CUDA
+bench-gpu:
+	@mkdir -p $(BENCH_RESULTS)
+	$(BIN)/python benchmarks/bench_gpu.py --out $(BENCH_RESULTS)/gpu
 
 ## bench-summary: reassemble benchmarks/results/bench.md from the parts already run
 bench-summary:

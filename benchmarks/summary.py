@@ -31,6 +31,7 @@ INPUTS = {
     "end_to_end": ("end_to_end.json", "bench_end_to_end.py (make bench-end-to-end)"),
     "compile": ("compile.json", "bench_compile.py (make bench-compile)"),
     "mesh": ("mesh.json", "bench_mesh.py (make bench-mesh)"),
+    "gradients": ("gradients.json", "bench_gradients.py (make bench-gradients)"),
 }
 DETAILS = (("Fields: evaluation, training step, fine-tuning step", "fields"),
            ("Operators: fit overhead, hnf vs the authors' set-up, memory at k = 256", "operator_speed"),
@@ -39,6 +40,7 @@ DETAILS = (("Fields: evaluation, training step, fine-tuning step", "fields"),
            ("End to end", "end_to_end"),
            ("`--compile` by thread setting", "compile"),
            ("`hnf mesh`", "mesh"),
+           ("Differentiating steps (fine-tuning, eikonal, GAD) and the batched hash encoding", "gradients"),
            ("Operator accuracy", "operator_accuracy"))
 NOT_RUN = "not run"
 GPU_NOTE = ("no GPU is lent to this task: nothing in this report ran with `--device cuda`, and no GPU "
@@ -203,6 +205,9 @@ def target_rows(inp: dict[str, dict | None], gpu_note: str = GPU_NOTE, results: 
     # ---- hnf mesh
     rows += mesh_rows(inp.get("mesh"))
 
+    # ---- fine-tuning, eikonal, GAD, batched hash encoding
+    rows += gradient_rows(inp.get("gradients"))
+
     # ---- GPU
     rows.append(_row("GPU: everything runs with `--device cuda`, measured by one short script where a GPU is lent",
                      NOT_RUN, NOT_RUN, "-", gpu_note))
@@ -268,6 +273,51 @@ def mesh_rows(data: dict | None) -> list[dict]:
                          "vertices)" + smoke, _yes(large["peak_rss_mb"] <= 2048), "mesh.json",
                          f"{large['wall_seconds']:.0f} s"))
     return rows
+
+
+GRADIENT_TARGETS = (
+    # (target, rows of gradients.json whose best ratio counts, threshold, ratio is floor / ours)
+    ("fine-tuning step >= 3x its straightforward reference (double backward, plain Adam)",
+     ("finetune: reference vs hnf eager", "finetune: reference vs hnf compiled"), 3.0),
+    ("eikonal training step >= 3x its straightforward reference",
+     ("eikonal: reference vs hnf eager", "eikonal: reference vs hnf compiled"), 3.0),
+    ("vs a pure-PyTorch batched hash encoding, eager, one thread: forward >= 3x", ("batched: forward",), 3.0),
+    ("vs the batched hash encoding: training step >= 4x", ("batched: training step",), 4.0),
+    ("vs the batched hash encoding: eikonal step >= 4x (hnf through value_and_gradient)",
+     ("batched: eikonal step",), 4.0),
+    ("compiled forward within 1.3x of the gather floor", ("gather floor vs hnf compiled forward",), 1 / 1.3),
+    ("GAD >= 3x faster than the eager GAD before (autograd per sample), equal results",
+     ("GAD: before (autograd) vs value_and_gradient eager", "GAD: before (autograd) vs value_and_gradient compiled"),
+     3.0),
+)
+
+
+def gradient_rows(data: dict | None) -> list[dict]:
+    """Rows of bench_gradients.py (one thread, side by side); the best of eager / compiled counts."""
+    if data is None:
+        return [_row(t, NOT_RUN, NOT_RUN, "gradients.json") for t, _, _ in GRADIENT_TARGETS]
+    found, meta, smoke = data["rows"], data["meta"], _smoke(data)
+    load = f"load average {meta['load_average_start'][0]} at start"
+    out = []
+    for target, names, threshold in GRADIENT_TARGETS:
+        parts = [(n, found[n]) for n in names if n in found]
+        if not parts:
+            out.append(_row(target, NOT_RUN, NOT_RUN, "gradients.json"))
+            continue
+        best = max(r["ratio"] for _, r in parts)
+        measured = "; ".join(f"{n.split(' vs ')[-1]} {r['ratio']:.2f}x ({r['reference_ms']:.0f} vs "
+                             f"{r['ours_ms']:.0f} ms)" for n, r in parts)
+        if "floor" in target:
+            floor = parts[0][1]
+            measured = f"{1 / best:.2f}x the floor ({floor['ours_ms']:.1f} vs {floor['reference_ms']:.1f} ms)"
+        out.append(_row(target, measured + smoke, _yes(best >= threshold), "gradients.json", load))
+    for name in ("finetune: hnf before (double backward) vs after (eager)",
+                 "eikonal: hnf before (double backward) vs after (eager)"):
+        if name in found:
+            r = found[name]
+            out.append(_row(name.replace(":", " step:"), f"{r['ratio']:.2f}x ({r['reference_ms']:.0f} vs "
+                            f"{r['ours_ms']:.0f} ms)" + smoke, "reported", "gradients.json", load))
+    return out
 
 
 def guard_failures(report: dict) -> list[str]:

@@ -113,7 +113,7 @@ def test_main_writes_both_files(summary, tmp_path, capsys):
     _write(tmp_path)
     summary.main(["--results", str(tmp_path)])
     data = json.loads((tmp_path / "bench.json").read_text())
-    assert len(data["targets"]) == 17
+    assert len(data["targets"]) == 17 + len(summary.GRADIENT_TARGETS)  # gradients.json absent: "not run" rows
     assert (tmp_path / "bench.md").read_text().startswith("# Performance report")
     assert "Targets met" in capsys.readouterr().out
 
@@ -201,3 +201,23 @@ def test_mesh_rows(summary, tmp_path):
     (tmp_path / "mesh.json").write_text(json.dumps(data))
     rows = [r for r in summary.build(tmp_path)["targets"] if r["source"] == "mesh.json"]
     assert [r["met"] for r in rows] == ["NO", "NO", "NO"]
+
+
+def test_gradient_rows_take_the_best_of_eager_and_compiled(summary, tmp_path):
+    def pair(ratio, ref=100.0):
+        return {"reference_ms": ref, "ours_ms": ref / ratio, "ratio": ratio}
+
+    rows = {"finetune: reference vs hnf eager": pair(2.5), "finetune: reference vs hnf compiled": pair(3.5),
+            "eikonal: reference vs hnf eager": pair(2.0), "batched: forward": pair(3.2),
+            "gather floor vs hnf compiled forward": pair(0.8, ref=10.0),
+            "eikonal: hnf before (double backward) vs after (eager)": pair(1.5)}
+    data = {"meta": {"load_average_start": [1.0, 1.0, 1.0], "quick": False}, "rows": rows}
+    got = {r["target"]: r for r in summary.gradient_rows(data)}
+    targets = [t for t, _, _ in summary.GRADIENT_TARGETS]
+    assert got[targets[0]]["met"] == "yes" and "compiled 3.50x" in got[targets[0]]["measured"]
+    assert got[targets[1]]["met"] == "NO"  # eager 2.0x, compiled not measured
+    assert got[targets[2]]["met"] == "yes"
+    assert got[targets[3]]["met"] == "not run"
+    assert got[targets[5]]["met"] == "yes" and got[targets[5]]["measured"].startswith("1.25x the floor")
+    assert got["eikonal step: hnf before (double backward) vs after (eager)"]["met"] == "reported"
+    assert summary.gradient_rows(None)[0]["met"] == "not run"
