@@ -1,4 +1,4 @@
-"""Field speed: evaluations/s, training steps/s and fine-tuning (double-backward) steps/s
+"""Field speed: evaluations/s, training steps/s and fine-tuning (gradient-matching) steps/s
 of hnf's fields against a reference.
 
 Both run in the same process, interleaved, on the same points; figures are medians of
@@ -139,7 +139,8 @@ def main() -> None:
     lines += ["", "Ratios: reference time / hnf time, median over interleaved rounds. 'train --compile': hnf's "
               "step through torch.compile (one-off compilation "
               + ", ".join(f"{r['arch']} {r['compile_seconds']:.0f} s" for r in rows) + ", not timed); the "
-              "fine-tuning step cannot be compiled (torch.compile has no double backward)."]
+              "fine-tuning step is hnf's eager one (closed-form gradient, first-order backward; compiled in "
+              "bench-gradients)."]
     table = "\n".join(lines)
     (RESULTS / "fields.md").write_text(table + "\n")
     print(table)
