@@ -20,6 +20,10 @@ class HybridField(nn.Module):
         super().__init__()
         self.config = config.validated()
         self.encoding = build_encoding(self.config)
+        if self.config.layout == "tcnn":
+            from hnf_cli.fields.tcnn import tcnn_mlp
+            self.mlp = tcnn_mlp(self.config)
+            return
         layers: list[nn.Module] = []
         width = self.config.encoding_width
         for _ in range(self.config.layers):
@@ -52,18 +56,26 @@ class HybridField(nn.Module):
         >>> bool(torch.allclose(grad, ad, atol=1e-6)), value.shape, grad.shape
         (True, torch.Size([5]), torch.Size([5, 3]))
         """
-        # row 0: the features; row 1 + i: their derivative along x_i. Values and derivatives
-        # go through each layer as one GEMM over N * (m + 1) rows; the bias only moves row 0.
-        h = self.encoding.value_and_slopes(points)  # (N, m + 1, C)
-        m = h.shape[1] - 1
+        # row 0 of the encoding's output: the features; row 1 + i: their derivative along x_i
+        stacked = getattr(self.encoding, "value_and_slopes", None)
+        if stacked is not None:
+            h = stacked(points)  # (N, m + 1, C)
+            z, grad = h[:, 0], h[:, 1:]
+        else:  # an encoding with only forward_with_gradient (tcnn layout)
+            z, grad = self.encoding.forward_with_gradient(points)
+        # the value goes through each layer as in forward (same rounding), the derivatives as
+        # one GEMM over N * m rows
         for layer in self.mlp:
             if isinstance(layer, nn.Linear):
-                h = h @ layer.weight.T
-                if layer.bias is not None:
-                    h = h + torch.cat([layer.bias.unsqueeze(0), layer.bias.new_zeros(m, layer.bias.shape[0])])
+                z = layer(z)
+                grad = grad @ layer.weight.T  # (N, m, in) @ (in, out)
+            elif hasattr(layer, "derivative"):  # a tcnn activation
+                grad = grad * layer.derivative(z).unsqueeze(1)
+                z = layer(z)
             else:  # ReLU: a derivative row is zeroed where the unit is off
-                h = h * (h[:, :1] > 0)
-        z, grad = h[:, 0], h[:, 1:]
+                on = z > 0
+                z = z * on
+                grad = grad * on.unsqueeze(1)
         if self.config.out_dim == 1:
             return z.squeeze(-1), grad.squeeze(-1)
         return z, grad.transpose(1, 2)
@@ -84,6 +96,9 @@ def field_memory_bytes(config: FieldConfig) -> int:
     >>> field_memory_bytes(FieldConfig())  # the default hash grid: mostly 16 x 2^19 x 2 floats
     48816748
     """
+    if config.layout == "tcnn":
+        from hnf_cli.fields.tcnn import tcnn_parameter_count
+        return 4 * tcnn_parameter_count(config)
     grid = sum(rows for rows, _ in grid_tables(config)) * config.features
     widths = [config.encoding_width] + [config.hidden] * config.layers + [config.out_dim]
     mlp = sum(fan_in * fan_out + fan_out for fan_in, fan_out in zip(widths[:-1], widths[1:]))
