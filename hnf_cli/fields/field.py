@@ -39,7 +39,7 @@ class HybridField(nn.Module):
     def value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Values and spatial gradients, computed forward (no autograd through the points).
 
-        The encoding's Jacobian comes in closed form (:meth:`forward_with_gradient`), and the
+        The encoding's Jacobian comes in closed form (``encoding.value_and_slopes``), and the
         MLP carries it forward layer by layer (``J <- W J``, zeroed where a ReLU is off), so
         the result equals ``torch.autograd.grad`` to float32 rounding, and a loss on the
         gradient needs only a first-order backward.
@@ -56,15 +56,23 @@ class HybridField(nn.Module):
         >>> bool(torch.allclose(grad, ad, atol=1e-6)), value.shape, grad.shape
         (True, torch.Size([5]), torch.Size([5, 3]))
         """
-        z, grad = self.encoding.forward_with_gradient(points)  # (N, C), (N, m, C)
+        # row 0 of the encoding's output: the features; row 1 + i: their derivative along x_i
+        stacked = getattr(self.encoding, "value_and_slopes", None)
+        if stacked is not None:
+            h = stacked(points)  # (N, m + 1, C)
+            z, grad = h[:, 0], h[:, 1:]
+        else:  # an encoding with only forward_with_gradient (tcnn layout)
+            z, grad = self.encoding.forward_with_gradient(points)
+        # the value goes through each layer as in forward (same rounding), the derivatives as
+        # one GEMM over N * m rows
         for layer in self.mlp:
             if isinstance(layer, nn.Linear):
                 z = layer(z)
-                grad = grad @ layer.weight.T  # (N, m, in) @ (in, out): one GEMM over N * m rows
+                grad = grad @ layer.weight.T  # (N, m, in) @ (in, out)
             elif hasattr(layer, "derivative"):  # a tcnn activation
                 grad = grad * layer.derivative(z).unsqueeze(1)
                 z = layer(z)
-            else:  # ReLU
+            else:  # ReLU: a derivative row is zeroed where the unit is off
                 on = z > 0
                 z = z * on
                 grad = grad * on.unsqueeze(1)
