@@ -93,14 +93,15 @@ def test_double_backward_works_for_training_losses():
     rng = np.random.default_rng(3)
     _, field, _, _ = _field(rng, dim=3, levels=3, base_resolution=4, log2_table_size=8, hidden=8, layers=2,
                             activation="Softplus", interpolation="Smoothstep")
-    x = torch.rand(64, 3, requires_grad=True)
+    x = torch.tensor(rng.uniform(0, 1, (64, 3)), dtype=torch.float32, requires_grad=True)
     (grad,) = torch.autograd.grad(field(x).sum(), x, create_graph=True)
     eikonal = ((grad.norm(dim=-1) - 1) ** 2).mean()
     eikonal.backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
                for p in field.parameters())
     value, closed = field.value_and_gradient(x.detach())
-    assert torch.allclose(closed, grad.detach(), atol=1e-6) and value.shape == (64,)
+    # gradients of size ~7 summed in a different order: float32 rounding is relative
+    assert torch.allclose(closed, grad.detach(), rtol=1e-5, atol=1e-5) and value.shape == (64,)
 
 
 def test_spatial_gradient_matches_finite_differences_of_the_reference():
