@@ -115,6 +115,9 @@ class OperatorOptions:
     seed: int = 0
     chunk: int | None = None
     max_memory_mb: float | None = None
+    sigma_mode: str = "fixed"
+    """fixed (``sigma`` as given), auto (one sigma chosen per field and target) or adaptive (one per
+    point); see :mod:`hnf_cli.operators.bandwidth`. The jobs replace ``sigma`` by the choice."""
 
     def to_attrs(self) -> dict[str, Any]:
         return {k: ("none" if v is None else v) for k, v in asdict(self).items()}

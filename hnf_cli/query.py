@@ -65,6 +65,10 @@ def check_options(opts: OperatorOptions, *, quantity: str | None = None) -> None
     if quantity is not None and quantity not in CURVATURE_QUANTITIES:
         raise HnfUsageError(f"unknown quantity {quantity!r}; choose one of {', '.join(CURVATURE_QUANTITIES)}")
     check_length("--sigma", opts.sigma)
+    if opts.sigma_mode not in ("fixed", "auto", "adaptive"):
+        raise HnfUsageError(f"--sigma mode must be a number, auto or adaptive, got {opts.sigma_mode!r}")
+    if opts.sigma_mode == "adaptive" and opts.method != "polyfit":
+        raise HnfUsageError(f"--sigma adaptive needs --method polyfit, got {opts.method}")
     check_length("--h", opts.h)
     check_sampler(opts.sampler)  # also when the method ignores it: a typo must not pass silently
     check_degree(opts.degree)
@@ -82,22 +86,60 @@ def field_values(field: torch.nn.Module, points: torch.Tensor, chunk: int = 2**1
         return run_chunked(lambda q, start: field(q), points, chunk=chunk)
 
 
+def _fit_with_uncertainty(field: torch.nn.Module, points: torch.Tensor, opts: OperatorOptions, degree: int,
+                          sigma: torch.Tensor | None, progress: Progress | None) -> Any:
+    from hnf_cli.operators.polyfit_stats import polyfit_with_uncertainty
+
+    return polyfit_with_uncertainty(field, points, sigma=opts.sigma if sigma is None else sigma, k=opts.k,
+                                    sampler=opts.sampler, seed=opts.seed, degree=degree, chunk=opts.chunk,
+                                    max_memory_mb=opts.max_memory_mb, progress=progress)
+
+
 def compute_normals(field: torch.nn.Module, points: torch.Tensor, opts: OperatorOptions,
-                    progress: Progress | None = None) -> dict[str, torch.Tensor]:
-    """Gradient (N, m), unit normals and field values at ``points`` (normalised frame)."""
+                    progress: Progress | None = None, sigma: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Gradient (N, m), unit normals and field values at ``points`` (normalised frame).
+
+    With the polynomial fit also ``normal_uncertainty_deg`` (N,) from the fit's residuals
+    (:mod:`hnf_cli.operators.polyfit_stats`); ``sigma`` (N,) gives each point its own sigma.
+    """
     check_options(opts)
-    grad = gradient(field, points, **opts.gradient_options(), progress=progress)
+    extra: dict[str, torch.Tensor] = {}
+    if opts.method == "polyfit":
+        fit = _fit_with_uncertainty(field, points, opts, opts.degree, sigma, progress)
+        grad = fit.gradient
+        extra["normal_uncertainty_deg"] = fit.normal_uncertainty_deg
+    else:
+        grad = gradient(field, points, **opts.gradient_options(), progress=progress)
+    if sigma is not None:
+        extra["sigma"] = sigma
     return {"gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
-            "sdf": field_values(field, points)}
+            "sdf": field_values(field, points), **extra}
 
 
 def compute_curvature(field: torch.nn.Module, points: torch.Tensor, quantity: str, opts: OperatorOptions,
-                      progress: Progress | None = None) -> dict[str, torch.Tensor]:
-    """A curvature quantity, the gradient of the same fit, normals and field values."""
+                      progress: Progress | None = None, sigma: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """A curvature quantity, the gradient of the same fit, normals and field values.
+
+    With the polynomial fit also ``normal_uncertainty_deg`` and (3-D) ``mean_curvature_uncertainty``
+    (N,); ``sigma`` (N,) gives each point its own sigma.
+    """
+    from hnf_cli.operators.dispatch import curvature_quantity
+
     check_options(opts, quantity=quantity)
-    values, grad = curvature(field, points, quantity, **opts.curvature_options(), progress=progress)
+    extra: dict[str, torch.Tensor] = {}
+    if opts.method == "polyfit":
+        fit = _fit_with_uncertainty(field, points, opts, 2, sigma, progress)
+        grad = fit.gradient
+        values = curvature_quantity(quantity, grad, fit.hessian)
+        extra["normal_uncertainty_deg"] = fit.normal_uncertainty_deg
+        if fit.mean_curvature_uncertainty is not None:
+            extra["mean_curvature_uncertainty"] = fit.mean_curvature_uncertainty
+    else:
+        values, grad = curvature(field, points, quantity, **opts.curvature_options(), progress=progress)
+    if sigma is not None:
+        extra["sigma"] = sigma
     return {quantity: values, "gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
-            "sdf": field_values(field, points)}
+            "sdf": field_values(field, points), **extra}
 
 
 def to_source_frame(checkpoint: Checkpoint, points: torch.Tensor, results: dict[str, torch.Tensor],
@@ -113,6 +155,10 @@ def to_source_frame(checkpoint: Checkpoint, points: torch.Tensor, results: dict[
         out[QUANTITY_DATASET[quantity]] = value
     out["normals"] = results["normals"].detach().double().cpu().numpy()
     out["sdf"] = results["sdf"].detach().double().cpu().numpy() / scale
+    # the fit's own error estimates; a per-point sigma stays in the normalised frame, as --sigma
+    for name, power in (("normal_uncertainty_deg", 0), ("mean_curvature_uncertainty", 1), ("sigma", 0)):
+        if name in results and (name != "mean_curvature_uncertainty" or quantity == "mean"):
+            out[name] = results[name].detach().double().cpu().numpy() * scale**power
     return pts, out
 
 

@@ -20,6 +20,10 @@ MethodOpt = Annotated[str, typer.Option("--method", "-m", help=method_help(("pol
                                          + ".")]
 SigmaOpt = Annotated[float, typer.Option("--sigma", help="Std of the Gaussian samples (polyfit, gad), in the "
                                          "field's normalised [-1, 1]^3 frame.")]
+SigmaChoiceOpt = Annotated[str, typer.Option("--sigma", help="Std of the Gaussian samples (polyfit, gad), in "
+                                               "the field's normalised [-1, 1]^3 frame: a number, auto (chosen "
+                                               "from the field per target, cached) or adaptive (one per point, "
+                                               "polyfit).")]
 HOpt = Annotated[float, typer.Option("--h", help="Finite-difference step (fd, sfd), normalised frame.")]
 KOpt = Annotated[int, typer.Option("--k", help="Samples per query point (polyfit, gad).")]
 SamplerOpt = Annotated[str, typer.Option("--sampler", help="iid (the paper's), sobol (scrambled Sobol), or "
@@ -66,3 +70,12 @@ def parse_floats(text: str, name: str) -> tuple[float, ...]:
     if not values:
         raise HnfUsageError(f"{name} is empty")
     return values
+
+
+def sigma_settings(text: str) -> dict[str, float | str]:
+    """``--sigma`` text -> keywords of OperatorOptions: ``{"sigma": 0.002, "sigma_mode": "fixed"}`` or
+    ``{"sigma_mode": "auto"}`` (usage error, exit 2, for anything else)."""
+    from hnf_cli.operators.bandwidth import parse_sigma
+
+    value = parse_sigma(text)
+    return {"sigma_mode": value} if isinstance(value, str) else {"sigma": value, "sigma_mode": "fixed"}

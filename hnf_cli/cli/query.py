@@ -24,7 +24,8 @@ from hnf_cli.cli.options import (
     QuietOpt,
     SamplerOpt,
     SeedOpt,
-    SigmaOpt,
+    SigmaChoiceOpt,
+    sigma_settings,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors, stderr
 
@@ -36,7 +37,7 @@ def normals(
                                                   "sdf), .ply (nx ny nz), .npy, .csv/.xyz, or - for stdout. "
                                                   "Default CKPT-normals.h5.")] = None,
     method: MethodOpt = "polyfit",
-    sigma: SigmaOpt = 1e-2,
+    sigma: SigmaChoiceOpt = "auto",
     h: HOpt = 2 / 128,
     k: KOpt = 256,
     sampler: SamplerOpt = "iid",
@@ -63,8 +64,8 @@ def normals(
     from hnf_cli.jobs.query import query_normals
     from hnf_cli.query import OperatorOptions
 
-    options = OperatorOptions(method=method, sigma=sigma, h=h, k=k, sampler=sampler, degree=degree, samples=samples,
-                              seed=seed, chunk=chunk, max_memory_mb=max_memory)
+    options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, degree=degree,
+                              samples=samples, seed=seed, chunk=chunk, max_memory_mb=max_memory)
     result = query_normals(checkpoint, output, options=options, points=points, n=n, mesh=mesh, device=device,
                            compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
     _print_report(result, "normals", as_json)
@@ -80,7 +81,7 @@ def curvature(
                                           "hessian.")] = "mean",
     method: Annotated[str, typer.Option("--method", "-m", help="polyfit (quadratic fit) or fd (central-"
                                         "difference Hessian); ad is ~0 on ReLU hybrid fields.")] = "polyfit",
-    sigma: SigmaOpt = 1e-2,
+    sigma: SigmaChoiceOpt = "auto",
     h: Annotated[float, typer.Option("--h", help="Finite-difference step (fd), normalised frame.")] = 2 / 64,
     k: KOpt = 256,
     sampler: SamplerOpt = "iid",
@@ -105,8 +106,8 @@ def curvature(
     from hnf_cli.jobs.query import query_curvature
     from hnf_cli.query import OperatorOptions
 
-    options = OperatorOptions(method=method, sigma=sigma, h=h, k=k, sampler=sampler, seed=seed, chunk=chunk,
-                              max_memory_mb=max_memory)
+    options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, seed=seed,
+                              chunk=chunk, max_memory_mb=max_memory)
     result = query_curvature(checkpoint, output, quantity=quantity, options=options, points=points, n=n, mesh=mesh,
                              device=device, compile_field=compile_field, force=force, colormap=not no_color,
                              reporter=ConsoleReporter(quiet))

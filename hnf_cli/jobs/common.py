@@ -229,3 +229,29 @@ def finish_resume_state(path: Path | None) -> None:
 
     if path is not None:
         remove_resume_state(path)
+
+
+# --------------------------------------------------------------------------- sigma selection
+
+
+def choose_sigma(ckpt: Any, opts: Any, target: str, reporter: Reporter, device: Any = "cpu") -> tuple[Any, Any]:
+    """Resolve ``--sigma auto`` / ``adaptive`` of ``opts`` (:class:`~hnf_cli.methods.OperatorOptions`) for
+    ``target`` (normals or curvature) on a checkpoint's field: ``(opts with the chosen sigma, SigmaChoice)``;
+    ``(opts, None)`` when sigma is fixed or the method takes none. The choice is cached per checkpoint
+    sha256 and settings (:func:`hnf_cli.operators.bandwidth.cached_select_sigma`)."""
+    from dataclasses import replace
+
+    from hnf_cli.methods import METHODS
+    from hnf_cli.operators.bandwidth import SigmaSearch, cached_select_sigma
+
+    if opts.sigma_mode == "fixed" or METHODS[opts.method].parameter != "sigma":
+        return opts, None
+    adaptive = opts.sigma_mode == "adaptive"
+    search = SigmaSearch(target=target, points=1024 if adaptive else 512, k=opts.k, sampler=opts.sampler,
+                         degree=opts.degree if target == "normals" else 2, method=opts.method, seed=opts.seed,
+                         per_point=adaptive)
+    with reporter.status(f"choosing sigma ({opts.sigma_mode}, {target})"):
+        choice = cached_select_sigma(ckpt.field, ckpt.sha256, search, dim=ckpt.config.dim, device=device)
+    for note in choice.warnings:
+        reporter.warn(note)
+    return replace(opts, sigma=choice.sigma), choice

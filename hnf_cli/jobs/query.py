@@ -19,6 +19,7 @@ from hnf_cli.jobs.common import (
     check_memory,
     check_reference_mesh,
     check_seed,
+    choose_sigma,
     evaluations_per_point,
     is_compiled,
     maybe_compiled,
@@ -107,11 +108,17 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     ckpt.field = maybe_compiled(ckpt.field, compile_field, (n if points is None else len(pts)) * per_point)
     if points is None:
         pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
+    opts, choice = choose_sigma(ckpt, opts, "curvature" if quantity else "normals", reporter, torch_device)
+    point_sigma = None
+    if choice is not None and opts.sigma_mode == "adaptive":
+        from hnf_cli.operators.bandwidth import sigma_at
+
+        point_sigma = sigma_at(choice, pts)
     with reporter.bar(kind, len(pts)) as update:
         if quantity is None:
-            results = compute_normals(ckpt.field, pts, opts, progress=update)
+            results = compute_normals(ckpt.field, pts, opts, progress=update, sigma=point_sigma)
         else:
-            results = compute_curvature(ckpt.field, pts, quantity, opts, progress=update)
+            results = compute_curvature(ckpt.field, pts, quantity, opts, progress=update, sigma=point_sigma)
     seconds = time.perf_counter() - started
     source_points, datasets = to_source_frame(ckpt, pts, results, quantity)
     report = {
@@ -122,6 +129,8 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         "seconds": seconds, "points_per_second": len(pts) / max(seconds, 1e-9),
         "gradient_norm": gradient_norm_stats(results["gradient"]),
     }
+    if choice is not None:
+        report["sigma_selection"] = choice.report()
     accuracy = analytic_accuracy(ckpt, pts, results, quantity)
     if mesh is not None:
         accuracy = _mesh_accuracy(ckpt, mesh, source_points, datasets, quantity, reporter)
@@ -136,6 +145,10 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     attrs = {"command": kind, **opts.to_attrs(), "checkpoint_sha256": ckpt.sha256, "hnf_version": __version__,
              "frame": "source (mesh) frame; sigma and h in the normalised frame", "points_from": origin,
              **({"quantity": quantity} if quantity else {})}
+    if choice is not None:
+        import json
+
+        attrs["sigma_selection"] = json.dumps(choice.report())
     write_output(out, points=source_points, values=datasets, attrs=attrs, force=force,
                  color_by="auto" if colormap else None)
     if report_path is not None:
@@ -156,6 +169,14 @@ def _mesh_accuracy(ckpt: Any, mesh: Path, source_points: np.ndarray, datasets: d
     accuracy = {"reference": f"mesh {mesh} (closest point)", "normals": normal_metrics(datasets["normals"],
                                                                                        truth["normals"]),
                 "distance_to_mesh_mean": float(truth["distance"].mean())}
+    if "normal_uncertainty_deg" in datasets:
+        from scipy.stats import spearmanr
+
+        from hnf_cli.evaluation.metrics import angle_errors_deg
+
+        errors = angle_errors_deg(datasets["normals"], truth["normals"])
+        rho = spearmanr(datasets["normal_uncertainty_deg"], errors).statistic if len(errors) > 2 else float("nan")
+        accuracy["normal_uncertainty_spearman"] = float(rho)
     if quantity == "mean":
         # RRE in the normalised frame, as in the paper and `hnf evaluate`
         accuracy["mean_curvature"] = curvature_metrics(datasets["mean_curvature"] / ckpt.scale,

@@ -139,7 +139,8 @@ def _need(value: float | None, name: str, method: str) -> float:
     return check_sigma(value, name=name)
 
 
-def _quantity(quantity: str, g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
+def curvature_quantity(quantity: str, g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
+    """A curvature quantity (see :func:`curvature`) from a gradient ``(N, m)`` and Hessian ``(N, m, m)``."""
     if quantity == "mean":
         return _curv.mean_curvature(g, hess)
     if quantity == "gaussian":
@@ -217,7 +218,7 @@ def curvature(
                 raise HnfUsageError("curvature needs a scalar field")
             g = gradient_from_coefficients(c, m, s)[:, 0, :].to(points.dtype)
             hess = hessian_from_coefficients(c, m, s).to(points.dtype)
-            return _quantity(quantity, g, hess), g
+            return curvature_quantity(quantity, g, hess), g
 
         values, g = fit_chunked(
             field,
@@ -246,7 +247,7 @@ def curvature(
 
     def run(q: torch.Tensor, start: int) -> tuple[torch.Tensor, torch.Tensor]:
         g, hess = kernel(q, start)
-        return _quantity(quantity, g, hess), g
+        return curvature_quantity(quantity, g, hess), g
 
     values, g = run_chunked(
         run,
