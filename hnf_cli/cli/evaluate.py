@@ -112,7 +112,9 @@ def _print_table(result, checkpoint: Path, mesh: Path) -> None:
 @handle_errors
 def sweep_sigma(
     checkpoint: Annotated[Path, typer.Argument(help="Field checkpoint.")],
-    mesh: Annotated[Path, typer.Option("--mesh", help="Reference mesh (ground truth).")],
+    mesh: Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh (ground truth). Without it: the "
+                                                  "ground-truth-free criterion of --sigma auto against sigma.")]
+    = None,
     target: Annotated[str, typer.Option("--target", help="normals (criterion: mean angle) or curvature "
                                         "(criterion: mean RRE).")] = "normals",
     method: Annotated[str, typer.Option("--method", "-m", help=SWEPT_HELP)] = "polyfit",
@@ -134,7 +136,8 @@ def sweep_sigma(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print only the best value (for shell capture); "
                                         "no progress bar.")] = False,
 ) -> None:
-    """Telescopic search of sigma (or FD's h) against a mesh's ground truth.
+    """Telescopic search of sigma (or FD's h) against a mesh's ground truth, beside the criterion of
+    --sigma auto; without --mesh the criterion alone.
 
     Example: `sigma=$(hnf sweep-sigma bunny.ckpt --mesh bunny.obj --quiet)`.
     """

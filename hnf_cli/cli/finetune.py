@@ -28,8 +28,9 @@ def finetune(
     checkpoint: Annotated[Path, typer.Argument(help="Pre-trained field checkpoint (M).")],
     output: Annotated[Path, typer.Option("--output", "-o", help="Fine-tuned checkpoint to write.")]
     = Path("tuned.ckpt"),
-    sigma: Annotated[Optional[float], typer.Option("--sigma", help="sigma of the polynomial-fit targets "
-                                                   "(normalised frame).")] = None,
+    sigma: Annotated[Optional[str], typer.Option("--sigma", help="sigma of the polynomial-fit targets "
+                                                 "(normalised frame), or auto (the default: chosen from the "
+                                                 "field).")] = None,
     sigmas: Annotated[Optional[str], typer.Option("--sigmas", help="Ensemble: comma-separated sigmas (the "
                                                   "paper: 1e-3 to 1e-2); the best member is kept.")] = None,
     target: Annotated[str, typer.Option("--target", help="polyfit or fd targets.")] = "polyfit",
@@ -77,7 +78,7 @@ def finetune(
 
     if sigma is not None and sigmas is not None:
         raise HnfUsageError("give --sigma or --sigmas, not both")
-    member_sigmas = parse_floats(sigmas, "--sigmas") if sigmas else ((sigma,) if sigma is not None else (1e-2,))
+    member_sigmas = parse_floats(sigmas, "--sigmas") if sigmas else (_sigma(sigma if sigma is not None else "auto"),)
     member_hs = parse_floats(hs, "--hs") if hs else (2 / 128,)
     result = finetune_field(checkpoint, output, sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
                             lr_final=lr_final, fresh_consistency=fresh_consistency, lam=lam, batch=batch,
@@ -85,3 +86,13 @@ def finetune(
                             resume=resume, save_every=save_every, seed=seed, device=device,
                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
     emit_report(result.report, as_json=as_json, title="hnf finetune")
+
+
+def _sigma(text: str) -> float | str:
+    """--sigma: a number or auto."""
+    from hnf_cli.operators.bandwidth import parse_sigma
+
+    value = parse_sigma(text)
+    if value == "adaptive":
+        raise HnfUsageError("hnf finetune takes --sigma as a number or auto (one sigma per ensemble member)")
+    return value

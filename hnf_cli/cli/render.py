@@ -43,8 +43,8 @@ def render(
     = 10.0,
     background: Annotated[str, typer.Option("--background", help="transparent, a colour name, #rrggbb or r,g,b.")]
     = "white",
-    sigma: Annotated[float, typer.Option("--sigma", help="polyfit sigma (std of its Gaussian samples), "
-                                         "normalised frame.")] = POLYFIT.default,
+    sigma: Annotated[str, typer.Option("--sigma", help="polyfit sigma (std of its Gaussian samples), "
+                                       "normalised frame, or auto (chosen from the field, cached).")] = "auto",
     gad_sigma: Annotated[float, typer.Option("--gad-sigma", help="GAD sigma, normalised frame.")] = GAD.default,
     h: Annotated[float, typer.Option("--h", help="FD step, normalised frame.")] = FD.default,
     sfd_h: Annotated[float, typer.Option("--sfd-h", help="SFD / SFD256 step, normalised frame.")] = SFD.default,
@@ -69,8 +69,19 @@ def render(
 
     result = render_field(checkpoint, output, methods=methods, shade_mode=shade_mode, azimuth=azimuth,
                           elevation=elevation, distance=distance, fov=fov, resolution=resolution, up=up,
-                          reference=reference, error_max=error_max, background=background, sigma=sigma,
+                          reference=reference, error_max=error_max, background=background, sigma=_sigma(sigma),
                           gad_sigma=gad_sigma, h=h, sfd_h=sfd_h, k=k, sampler=sampler, degree=degree, chunk=chunk,
                           seed=seed, device=device, compile_field=compile_field, force=force,
                           reporter=ConsoleReporter(quiet))
     emit_report(result.report, as_json=as_json, title="hnf render")
+
+
+def _sigma(text: str) -> float | str:
+    """--sigma: a number or auto (adaptive is for normals and curvature)."""
+    from hnf_cli.errors import HnfUsageError
+    from hnf_cli.operators.bandwidth import parse_sigma
+
+    value = parse_sigma(text)
+    if value == "adaptive":
+        raise HnfUsageError("hnf render takes --sigma as a number or auto; adaptive is for hnf normals and curvature")
+    return value

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from hnf_cli.errors import HnfUsageError
 
@@ -68,25 +69,45 @@ def telescopic_search(objective: Callable[[float], float], coarse: tuple[float, 
     return SweepResult(best=best, best_score=best_score, curve=curve, coarse=coarse, bracket=bracket)
 
 
-def plot_sweep(result: SweepResult, path: str, *, xlabel: str, ylabel: str, title: str = "") -> None:
-    """Save the sweep curve (log x) with the chosen value marked, as a PNG."""
+def plot_sweep(result: SweepResult | None, path: str, *, xlabel: str, ylabel: str, title: str = "",
+               criterion: Any = None) -> None:
+    """Save the sweep curve (log x) with the chosen value marked, as a PNG; ``criterion`` (a
+    :class:`~hnf_cli.operators.bandwidth.SigmaChoice`) adds the ground-truth-free criterion of
+    ``--sigma auto`` on a second axis with its choice. ``result`` None: the criterion alone."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pts = sorted((v, s) for v, s in result.curve if math.isfinite(s))
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    if pts:
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", ms=3, lw=1)
-    ax.axvline(result.best, color="tab:red", ls="--", lw=1)
-    ax.plot([result.best], [result.best_score], "r*", ms=12, label=f"best {result.best:.4g}")
+    handles = []
+    if result is not None:
+        pts = sorted((v, s) for v, s in result.curve if math.isfinite(s))
+        if pts:
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", ms=3, lw=1, label="ground truth")
+        ax.axvline(result.best, color="tab:red", ls="--", lw=1)
+        ax.plot([result.best], [result.best_score], "r*", ms=12, label=f"best {result.best:.4g}")
+        ax.set_ylabel(ylabel)
+        ax.set_yscale("log")
+        handles = ax.get_legend_handles_labels()
+    if criterion is not None:
+        cax = ax.twinx() if result is not None else ax
+        cax.plot(criterion.midpoints, criterion.criterion, "s-", ms=3, lw=1, color="tab:green",
+                 label="criterion (no ground truth)")
+        cax.axvline(criterion.sigma, color="tab:green", ls=":", lw=1.5, label=f"auto {criterion.sigma:.4g}")
+        cax.set_yscale("log")
+        cax.set_ylabel("criterion: " + ("angle between neighbouring sigma (deg)" if criterion.target == "normals"
+                                        else "|H change| between neighbouring sigma"))
+        if cax is not ax:
+            h2 = cax.get_legend_handles_labels()
+            handles = (handles[0] + h2[0], handles[1] + h2[1])
+        else:
+            handles = cax.get_legend_handles_labels()
     ax.set_xscale("log")
-    ax.set_yscale("log")
     ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
     ax.set_title(title)
-    ax.legend()
+    if handles:
+        ax.legend(*handles, fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, format="png")

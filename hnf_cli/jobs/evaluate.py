@@ -147,13 +147,16 @@ class SweepReport:
     """The JSON report (also written to ``json_path``)."""
 
 
-def sweep_sigma(checkpoint: str | Path, mesh: str | Path, *, target: str = "normals", method: str = "polyfit",
-                k: int = 256, sampler: str = "iid", degree: int = 1, fine: int = 20, eval_points: int = 8192,
-                output: Path | None = None, chunk: int | None = None, seed: int = 0, device: str = "cpu",
-                compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT) -> SweepReport:
-    """Telescopic search of an operator's sigma (or FD's h) against ``mesh``'s ground truth.
+def sweep_sigma(checkpoint: str | Path, mesh: str | Path | None = None, *, target: str = "normals",
+                method: str = "polyfit", k: int = 256, sampler: str = "iid", degree: int = 1, fine: int = 20,
+                eval_points: int = 8192, output: Path | None = None, chunk: int | None = None, seed: int = 0,
+                device: str = "cpu", compile_field: bool | None = None, force: bool = False,
+                reporter: Reporter = SILENT) -> SweepReport:
+    """Telescopic search of an operator's sigma (or FD's h) against ``mesh``'s ground truth, beside
+    the ground-truth-free criterion of ``--sigma auto`` (:mod:`hnf_cli.operators.bandwidth`) for the
+    sigma operators; without ``mesh`` the criterion alone (its choice is then ``best``).
 
-    Writes the curve as JSON to ``output`` (default CKPT-sweep-TARGET-METHOD.json) and a PNG
+    Writes the curve(s) as JSON to ``output`` (default CKPT-sweep-TARGET-METHOD.json) and a PNG
     plot beside it.
     """
     from hnf_cli.evaluation.evaluate import MethodSettings, evaluate_curvature, evaluate_normals, settings_dict
@@ -163,12 +166,16 @@ def sweep_sigma(checkpoint: str | Path, mesh: str | Path, *, target: str = "norm
     from hnf_cli.methods import SWEPT_NORMAL_METHODS, check_fit_k
     from hnf_cli.query import OperatorOptions, check_options
 
-    checkpoint, mesh = Path(checkpoint), Path(mesh)
+    checkpoint = Path(checkpoint)
+    mesh = Path(mesh) if mesh is not None else None
     if target not in ("normals", "curvature"):
         raise HnfUsageError(f"unknown --target {target!r}; choose normals or curvature")
     allowed = SWEPT_NORMAL_METHODS if target == "normals" else MESH_CURVATURE_METHODS
     if method not in allowed:
         raise HnfUsageError(f"--method {method!r} cannot be swept for {target}; choose one of {', '.join(allowed)}")
+    if mesh is None and METHODS[method].parameter != "sigma":
+        raise HnfUsageError(f"sweep-sigma without --mesh plots the sigma criterion, which needs a sigma method "
+                            f"(polyfit{', gad' if target == 'normals' else ''}); --method {method} needs --mesh")
     if fine < 0:
         raise HnfUsageError(f"--fine must be >= 0, got {fine}")
     check_options(OperatorOptions(k=k, sampler=sampler, degree=degree, chunk=chunk, seed=seed))
@@ -177,6 +184,9 @@ def sweep_sigma(checkpoint: str | Path, mesh: str | Path, *, target: str = "norm
         check_fit_k(k, 2 if target == "curvature" or degree == 2 else 1, option="--k")
     out = Path(output) if output is not None else Path(f"{checkpoint.stem}-sweep-{target}-{method}.json")
     png = out.with_suffix(".png")
+    if mesh is None:
+        return _criterion_only(checkpoint, target, method, k, sampler, degree, seed, device, out, png, force,
+                               reporter)
     started = time.perf_counter()
     # the telescopic search evaluates about a dozen candidate lengths
     per_point = k if method in ("polyfit", "gad") else 6
@@ -202,11 +212,53 @@ def sweep_sigma(checkpoint: str | Path, mesh: str | Path, *, target: str = "norm
               "coarse_grid": list(grid), "curve": [{"value": v, "score": sc} for v, sc in result.curve],
               "rows": rows, "eval_points": len(truth.points), "settings": settings_dict(settings),
               "seconds": time.perf_counter() - started}
+    choice = None
+    if parameter == "sigma":
+        choice = _criterion(ckpt, target, method, k, sampler, degree, seed, device, reporter)
+        report["sigma_criterion"] = choice.report()
     write_json_report(out, report, force=force)
     with atomic_output(png, force=force) as tmp:
         plot_sweep(result, str(tmp), xlabel=f"{parameter} (normalised frame)",
                    ylabel="mean angle error (deg)" if target == "normals" else "mean RRE",
-                   title=f"{checkpoint.stem}: {method} {target}")
+                   title=f"{checkpoint.stem}: {method} {target}", criterion=choice)
     return SweepReport(json_path=out, plot_path=png, parameter=parameter, criterion=criterion, best=result.best,
                        best_score=result.best_score, result=result, report=report)
 
+
+
+def _criterion(ckpt: Any, target: str, method: str, k: int, sampler: str, degree: int, seed: int, device: str,
+               reporter: Reporter) -> Any:
+    """The ``--sigma auto`` criterion's curve and choice on a loaded checkpoint (cached)."""
+    from hnf_cli.jobs.common import choose_sigma
+    from hnf_cli.query import OperatorOptions
+
+    opts = OperatorOptions(method=method, k=k, sampler=sampler, degree=degree, seed=seed, sigma_mode="auto")
+    return choose_sigma(ckpt, opts, target, reporter, device)[1]
+
+
+def _criterion_only(checkpoint: Path, target: str, method: str, k: int, sampler: str, degree: int, seed: int,
+                    device: str, out: Path, png: Path, force: bool, reporter: Reporter) -> SweepReport:
+    """sweep-sigma without a mesh: the criterion against sigma, its choice, JSON + PNG."""
+    from hnf_cli.evaluation.sweep import plot_sweep
+    from hnf_cli.fields.checkpoint import load_checkpoint
+    from hnf_cli.io.atomic import atomic_output, check_output_path
+    from hnf_cli.io.outputs import write_json_report
+    from hnf_cli.jobs.common import resolve_device
+
+    for path in (out, png):
+        check_output_path(path, force)
+    started = time.perf_counter()
+    torch_device = resolve_device(device)
+    ckpt = load_checkpoint(checkpoint, torch_device)
+    choice = _criterion(ckpt, target, method, k, sampler, degree, seed, torch_device, reporter)
+    score = min((c for c in choice.criterion if np.isfinite(c)), default=float("nan"))
+    report = {"checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "mesh": None, "target": target,
+              "method": method, "parameter": "sigma", "criterion": "sigma_criterion", "best": choice.sigma,
+              "best_score": score, "sigma_criterion": choice.report(), "settings": {"k": k, "sampler": sampler,
+              "degree": degree, "seed": seed}, "seconds": time.perf_counter() - started}
+    write_json_report(out, report, force=force)
+    with atomic_output(png, force=force) as tmp:
+        plot_sweep(None, str(tmp), xlabel="sigma (normalised frame)", ylabel="", criterion=choice,
+                   title=f"{checkpoint.stem}: {method} {target} (no ground truth)")
+    return SweepReport(json_path=out, plot_path=png, parameter="sigma", criterion="sigma_criterion",
+                       best=choice.sigma, best_score=score, result=None, report=report)

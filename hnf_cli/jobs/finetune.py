@@ -16,6 +16,7 @@ from hnf_cli.jobs.common import (
     resolve_device,
     resume_state_path,
 )
+from hnf_cli.methods import METHODS
 
 
 @dataclass
@@ -31,7 +32,8 @@ class FinetuneReport:
     """The report the CLI prints: chosen parameter, AD angle before/after, members, timings."""
 
 
-def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *, sigmas: tuple[float, ...] = (1e-2,),
+def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
+                   sigmas: tuple[float | str, ...] = (1e-2,),
                    target: str = "polyfit", hs: tuple[float, ...] = (2 / 128,), steps: int = 400, lr: float = 2e-3,
                    lr_final: float | None = None, fresh_consistency: float = 0.0, lam: float = 3e-4,
                    batch: int = 4096, pool_size: int = 2**18, k: int = 64, sampler: str = "shared",
@@ -41,7 +43,8 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     """Fine-tune the field of ``checkpoint`` (M) with loss |F - M|^2 + lam ||grad_AD F - grad_hat M||^2.
 
     One ensemble member per sigma (``target="polyfit"``) or FD step h (``"fd"``), lengths in
-    the normalised frame; the best member is kept, judged by AD normal error against ``mesh``
+    the normalised frame (``"auto"``: the field's own choice for normals, as ``hnf normals --sigma
+    auto`` with this job's k and sampler); the best member is kept, judged by AD normal error against ``mesh``
     (else by agreement with M's polynomial-fit normals). ``plot`` writes each member's error
     against wall time as a PNG.
     """
@@ -52,7 +55,9 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     output = Path(output)
     started = time.perf_counter()
     check_seed(seed)
-    config = FinetuneConfig(sigmas=sigmas, target=target, hs=hs, steps=steps, lr=lr, lr_final=lr_final, lam=lam,
+    auto = [i for i, value in enumerate(sigmas) if value == "auto"]
+    given = tuple(METHODS["polyfit"].default if value == "auto" else value for value in sigmas)
+    config = FinetuneConfig(sigmas=given, target=target, hs=hs, steps=steps, lr=lr, lr_final=lr_final, lam=lam,
                             fresh_consistency=fresh_consistency, batch=batch, pool_size=pool_size, k=k,
                             sampler=sampler, seed=seed).validated()
     check_output_path(output, force)
@@ -60,6 +65,17 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
         check_output_path(plot, force)
     torch_device = resolve_device(device)
     parent = load_checkpoint(checkpoint, torch_device)
+    choice = None
+    if auto and target == "polyfit":
+        from dataclasses import replace
+
+        from hnf_cli.jobs.common import choose_sigma
+        from hnf_cli.methods import OperatorOptions
+
+        opts = OperatorOptions(method="polyfit", k=k, sampler=sampler, seed=seed, sigma_mode="auto")
+        _, choice = choose_sigma(parent, opts, "normals", reporter, torch_device)
+        chosen = tuple(choice.sigma if i in auto else value for i, value in enumerate(config.sigmas))
+        config = replace(config, sigmas=tuple(dict.fromkeys(chosen))).validated()
     state = resume_state_path(output, resume, save_every, reporter)
     settings = {"parent_sha256": parent.sha256, "mesh": None if mesh is None else str(mesh),
                 "eval_points": eval_points, "device": str(torch_device)}
@@ -83,6 +99,8 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
               "members": [{m["parameter"]: m["value"], "ad_angle_deg": m["error"], "seconds": m["seconds"],
                            "seconds_per_step": m["seconds_per_step"], "curve": m["curve"]}
                           for m in summary["members"]]}
+    if choice is not None:
+        report["sigma_selection"] = choice.report()
     if plot is not None:
         plot_accuracy_vs_time(result, plot, force=force)
         report["plot"] = str(plot)

@@ -74,7 +74,7 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
                  methods: str | Sequence[str] = "ad,fd,polyfit", shade_mode: str = "specular", azimuth: float = 30.0,
                  elevation: float = 20.0, distance: float | None = None, fov: float = 40.0,
                  resolution: str | int = "512", up: str = "y", reference: Path | None = None,
-                 error_max: float = 10.0, background: str = "white", sigma: float = METHODS["polyfit"].default,
+                 error_max: float = 10.0, background: str = "white", sigma: float | str = METHODS["polyfit"].default,
                  gad_sigma: float = METHODS["gad"].default, h: float = METHODS["fd"].default,
                  sfd_h: float = METHODS["sfd"].default, k: int = 256, sampler: str = "iid", degree: int = 1,
                  chunk: int | None = None, seed: int = 0, device: str = "cpu", compile_field: bool | None = None,
@@ -103,7 +103,9 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
     R.check_fov(fov)
     R.up_vector(up)
     bg = R.parse_background(background)
-    for name, value in (("--sigma", sigma), ("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h)):
+    if sigma != "auto":
+        check_length("--sigma", sigma)
+    for name, value in (("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h)):
         check_length(name, value)
     require_positive("--error-max", error_max)
     require_positive("--distance", distance, allow_none=True)
@@ -155,6 +157,15 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
                        f"{radius:.3g} mesh units of ({', '.join(f'{v:.3g}' for v in target)}))")
     points = trace.points[trace.hit]
     view = directions[hit]
+    choice = None
+    if sigma == "auto":  # the field's own choice for normals (cached per checkpoint and settings)
+        from hnf_cli.jobs.common import choose_sigma
+        from hnf_cli.methods import OperatorOptions
+
+        auto = OperatorOptions(method="polyfit", k=k, sampler=sampler, degree=degree, seed=seed, sigma_mode="auto")
+        if "polyfit" in method_list:
+            auto, choice = choose_sigma(ckpt, auto, "normals", reporter, torch_device)
+        sigma = auto.sigma
     settings = MethodSettings(polyfit_sigma=sigma, gad_sigma=gad_sigma, fd_h=h, sfd_h=sfd_h, k=k, sampler=sampler,
                               degree=degree, seed=seed, chunk=chunk)
 
@@ -222,6 +233,8 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
         "pixels_hit": int(hit.sum()), "trace": {**trace.stats(), "seconds": trace_seconds},
         "methods": rows_report, "settings": settings_dict(settings), "device": str(torch_device),
     }
+    if choice is not None:
+        report["sigma_selection"] = choice.report()
     if ref_report is not None:
         report["reference"] = ref_report
     report["seconds"] = time.perf_counter() - started

@@ -76,10 +76,12 @@ __all__ = ["CURVATURE_SHIFT", "NORMALS_SHIFT", "SigmaChoice", "SigmaSearch", "ca
 
 SELECTION_VERSION = 1
 """Bump when the criterion changes, so cached choices are recomputed."""
-NORMALS_SHIFT = 1.0
-"""``sigma* / argmin D`` for normals (calibrated: benchmarks/bench_sigma.py)."""
-CURVATURE_SHIFT = 1.0
-"""``sigma* / argmin D`` for mean curvature (calibrated: benchmarks/bench_sigma.py)."""
+NORMALS_SHIFT = 1.72
+"""``sigma* / argmin D`` for normals: calibrated on the bunny's default field alone (oracle 0.0086 of a
+fine ground-truth sweep / argmin 0.0050 at the default settings); the bunny is left out of the
+reported summary of ``benchmarks/bench_sigma.py``."""
+CURVATURE_SHIFT = 0.63
+"""``sigma* / argmin D`` for mean curvature: calibrated on the bunny alone (oracle 0.0083 / argmin 0.0131)."""
 NEIGHBOURS = 16
 """Selection points whose criterion curves are averaged per point (adaptive)."""
 SIGMA_MODES = ("auto", "adaptive")
@@ -246,7 +248,8 @@ def _search_index(high: np.ndarray, low: np.ndarray) -> int:
 
 
 def _refined_argmin(mid: np.ndarray, curve: np.ndarray) -> tuple[float, bool]:
-    """Minimiser of ``curve`` over ``mid`` (parabola in log-log), and whether it is at an end."""
+    """Minimiser of ``curve`` over ``mid`` (vertex of the parabola through the smallest value and
+    its two neighbours in ``(log sigma, log D)``, kept within half a step), and whether it is at an end."""
     finite = np.isfinite(curve)
     if not finite.any():
         return float(mid[len(mid) // 2]), True
@@ -256,11 +259,12 @@ def _refined_argmin(mid: np.ndarray, curve: np.ndarray) -> tuple[float, bool]:
         return float(mid[j]), True
     x = np.log(mid[j - 1 : j + 2])
     y = np.log(np.maximum(c[j - 1 : j + 2], 1e-300))
-    denom = (y[0] - 2 * y[1] + y[2])
+    denom = y[0] - 2 * y[1] + y[2]
     if not np.isfinite(denom) or denom <= 0:
         return float(mid[j]), False
-    step = (x[2] - x[1]) * 0.5 * (y[0] - y[2]) / denom
-    return float(np.exp(x[1] + np.clip(step, -(x[2] - x[1]) / 2, (x[2] - x[1]) / 2))), False
+    half = (x[2] - x[1]) / 2
+    step = half * (y[0] - y[2]) / denom
+    return float(np.exp(x[1] + np.clip(step, -half, half))), False
 
 
 def select_sigma(field: Field, points: torch.Tensor | None = None, options: SigmaSearch | None = None, *,
