@@ -130,6 +130,19 @@ bench-mesh: $(BENCH_CKPT_DEP)
 	@mkdir -p $(BENCH_RESULTS)
 	$(BIN)/python benchmarks/bench_mesh.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) --out $(BENCH_RESULTS)/mesh $(BENCH_MESH_OPTS)
 
+## bench-sigma: --sigma auto / adaptive vs a fine ground-truth sweep on the trained default fields in
+## $(SIGMA_FIELDS) and a torus field (issue 16); a rerun measures only the shapes not done yet
+SIGMA_FIELDS ?= /work/fields
+.PHONY: bench-sigma
+bench-sigma: $(RUNS)/torus.ckpt
+	@mkdir -p $(BENCH_RESULTS)/sigma
+	$(BENCH_PY) benchmarks/bench_sigma.py --fields $(SIGMA_FIELDS) --meshes $(MESHES) --torus $(RUNS)/torus.ckpt \
+	  --compile --out $(BENCH_RESULTS)/sigma
+
+$(RUNS)/torus.ckpt:
+	@mkdir -p $(RUNS)
+	$(BIN)/hnf train --shape torus -o $@ --force
+
 ## bench-summary: reassemble benchmarks/results/bench.md from the parts already run
 bench-summary:
 	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)

@@ -24,6 +24,7 @@ validation:
 nav:
   - Home: index.md
   - Commands: commands.md
+  - Choosing sigma: choosing-sigma.md
   - Python API: python-api.md
   - File formats and frames: formats-and-frames.md
   - Reproducing the paper: reproducing-the-paper.md
