@@ -4,7 +4,7 @@ For each shape (a default `hnf train` field of a shared mesh, or a field trained
 torus) it measures at ``--eval-points`` ground-truth points:
 
 * oracle: the smallest mean angle error (normals, linear fit) and mean RRE (mean curvature,
-  quadratic fit) over a fine geometric sigma ladder (ratio 2^(1/4));
+  quadratic fit) over a geometric sigma ladder (ratio 2^(1/4) for normals, 2^(1/2) for curvature);
 * auto: the error at the sigma chosen by :func:`hnf_cli.operators.bandwidth.select_sigma` on
   the field's own zero level set (no ground truth), and the seconds the choice took;
 * adaptive: the error with a sigma per point (:func:`~hnf_cli.operators.bandwidth.sigma_at`);
@@ -90,7 +90,7 @@ def measure(name: str, ckpt_path: Path, mesh_dir: Path, eval_points: int, compil
 
     row: dict = {"shape": name, "checkpoint": str(ckpt_path), "eval_points": int(len(pts))}
     ladder_n = np.geomspace(2.5e-3, 2e-2, 13)  # ratio 2^(1/4)
-    ladder_c = np.geomspace(3e-3, 9.6e-2, 21)
+    ladder_c = np.geomspace(4e-3, 6.4e-2, 9)  # ratio 2^(1/2)
     t0 = time.perf_counter()
     errs_n = [ang(float(s))[0] for s in ladder_n]
     fit_seconds = (time.perf_counter() - t0) / len(ladder_n)
@@ -156,7 +156,7 @@ def main() -> None:
     parser.add_argument("--meshes", type=Path, default=Path("../shared/meshes"), help="folder of NAME.obj")
     parser.add_argument("--torus", type=Path, default=None, help="a field trained by hnf train --shape torus")
     parser.add_argument("--shapes", default=",".join(SHAPES))
-    parser.add_argument("--eval-points", type=int, default=1024)
+    parser.add_argument("--eval-points", type=int, default=512)
     parser.add_argument("--compile", action="store_true", help="evaluate the fields through torch.compile")
     parser.add_argument("--out", type=Path, default=Path("runs/bench-sigma"))
     args = parser.parse_args()

@@ -247,11 +247,29 @@ def choose_sigma(ckpt: Any, opts: Any, target: str, reporter: Reporter, device: 
     if opts.sigma_mode == "fixed" or METHODS[opts.method].parameter != "sigma":
         return opts, None
     adaptive = opts.sigma_mode == "adaptive"
-    search = SigmaSearch(target=target, points=1024 if adaptive else 512, k=opts.k, sampler=opts.sampler,
-                         degree=opts.degree if target == "normals" else 2, method=opts.method, seed=opts.seed,
-                         per_point=adaptive)
+    low, high = field_ladder(ckpt.config, target)
+    search = SigmaSearch(target=target, low=low, high=high, points=1024 if adaptive else 512, k=opts.k,
+                         sampler=opts.sampler, degree=opts.degree if target == "normals" else 2, method=opts.method,
+                         seed=opts.seed, per_point=adaptive)
     with reporter.status(f"choosing sigma ({opts.sigma_mode}, {target})"):
         choice = cached_select_sigma(ckpt.field, ckpt.sha256, search, dim=ckpt.config.dim, device=device)
     for note in choice.warnings:
         reporter.warn(note)
     return replace(opts, sigma=choice.sigma), choice
+
+
+def field_ladder(config: Any, target: str) -> tuple[float | None, float | None]:
+    """The sigma ladder's ends for a checkpoint's field: the defaults of
+    :class:`~hnf_cli.operators.bandwidth.SigmaSearch`, raised so that the ladder starts at half the
+    finest grid cell (below it a grid field is locally smooth and the criterion cannot see its
+    noise), with at least 9 values; ``(None, None)`` (the defaults) when that changes nothing."""
+    from hnf_cli.operators.bandwidth import SigmaSearch
+
+    default = SigmaSearch(target=target).resolved()
+    finest = max(getattr(config, "resolutions", lambda: [0])() or [0])
+    if finest <= 0 or 1.0 / finest <= default.low:
+        return None, None
+    low = 1.0 / finest  # half a cell of the [-1, 1] domain
+    # not much wider than the default top: at a sigma near the shape's size the normals of all
+    # scales converge to the global fit's, and the criterion falls again
+    return low, min(4 * default.high, max(default.high, low * 16))

@@ -17,18 +17,26 @@ fits use the same random offsets (common random numbers, one seed), and
 
     D(sigma_j) = mean over surface points of angle(n(sigma_j), n(sigma_{j+1}))
 
-is ``~ (q^2 - 1) b(sigma_j) + c v(sigma_j)``: large at small sigma (noise), large at
-large sigma (bias) and smallest where the two balance -- the *quasi-optimality
-criterion* of regularisation theory (Tikhonov & Glasko), used here because it needs no
-noise level (Lepski's method does: it trusts the smallest scale, which on a hybrid field
-is the noisy, confidently wrong autodiff regime; held-out cross-validation predicts the
-field's values, noise included, so it also prefers tiny sigma).  The minimiser of ``D``
-sits a constant factor below the error's minimiser (for ``b ~ sigma^2``,
-``v ~ sigma^-p`` the factor is ``((1 - q^-p)/(q^2 - 1))^(1/(2+p))``, about 0.66 for
-``p = 1``), so the choice is ``sigma* = shift * argmin D`` with ``shift`` calibrated once
-(:data:`NORMALS_SHIFT`, :data:`CURVATURE_SHIFT`; see ``benchmarks/bench_sigma.py`` for
-the data they were chosen on).  The argmin is refined by a parabola through the
-smallest ``D`` and its neighbours in ``(log sigma, log D)``.
+is ``~ (q^beta - 1) b(sigma_j) + (1 - q^-p) v(sigma_j)`` for ``b ~ sigma^beta``,
+``v ~ sigma^-p``: large at small sigma (noise), large at large sigma (bias) and smallest
+where the two balance -- the *quasi-optimality criterion* of regularisation theory
+(Tikhonov & Glasko), used here because it needs no noise level (Lepski's method does: it
+trusts the smallest scale, which on a hybrid field is the noisy, confidently wrong
+autodiff regime; held-out cross-validation predicts the field's values, noise included,
+so it also prefers tiny sigma).
+
+The minimiser of ``D`` is not the error's: the two parts enter ``D`` with different
+weights.  For normals (rule ``plug-in``) the two power laws are fitted to ``D`` right of
+its noise peak (four parameters in log space), which gives both weights, and the sum
+``b + v`` they imply is minimised: the exponents come from the field, nothing is
+calibrated.  Measured on the bunny's and the torus's default fields it lands within 15 % of
+the oracle sigma where ``argmin D`` is 40 % (torus: 4 %) below it.  For curvature the
+fit is poorly conditioned (``D`` is flat over a decade on real fields) and the rule is
+``shift``: ``sigma* = CURVATURE_SHIFT * argmin D``, the constant chosen on the bunny alone
+(:data:`CURVATURE_SHIFT`; ``benchmarks/bench_sigma.py`` reports the other shapes).  The
+argmin is refined by a parabola through the smallest ``D`` and its neighbours in
+``(log sigma, log D)``; if the power-law fit fails, normals fall back to
+``NORMALS_SHIFT * argmin D``.
 
 For curvature the same criterion reads the quadratic fit's mean curvature:
 ``D = mean |H(sigma_j) - H(sigma_{j+1})|``.
@@ -74,12 +82,11 @@ Field = Callable[[torch.Tensor], torch.Tensor]
 __all__ = ["CURVATURE_SHIFT", "NORMALS_SHIFT", "SigmaChoice", "SigmaSearch", "cached_select_sigma",
            "parse_sigma", "select_sigma", "sigma_cache_dir"]
 
-SELECTION_VERSION = 1
+SELECTION_VERSION = 2
 """Bump when the criterion changes, so cached choices are recomputed."""
 NORMALS_SHIFT = 1.72
-"""``sigma* / argmin D`` for normals: calibrated on the bunny's default field alone (oracle 0.0086 of a
-fine ground-truth sweep / argmin 0.0050 at the default settings); the bunny is left out of the
-reported summary of ``benchmarks/bench_sigma.py``."""
+"""``sigma* / argmin D`` for normals when the plug-in fit fails: the bunny's default field (oracle 0.0086
+of a fine ground-truth sweep / argmin 0.0050 at the default settings)."""
 CURVATURE_SHIFT = 0.63
 """``sigma* / argmin D`` for mean curvature: calibrated on the bunny alone (oracle 0.0083 / argmin 0.0131)."""
 NEIGHBOURS = 16
@@ -129,6 +136,9 @@ class SigmaSearch:
     """``sigma* / argmin D`` (default :data:`NORMALS_SHIFT` / :data:`CURVATURE_SHIFT`)."""
     per_point: bool = False
     """Also keep each selection point's choice (for adaptive)."""
+    rule: str | None = None
+    """``plug-in`` (the error implied by D's fitted power laws; default for normals) or ``shift``
+    (``shift * argmin D``; default for curvature)."""
 
     def resolved(self) -> SigmaSearch:
         """The settings with defaults filled in, checked."""
@@ -142,8 +152,11 @@ class SigmaSearch:
             raise HnfUsageError(f"the sigma ladder needs 0 < low < high with at least 3 values, got {low}..{high}")
         if self.points < 8:
             raise HnfUsageError(f"the sigma search needs at least 8 points, got {self.points}")
+        rule = self.rule if self.rule is not None else ("shift" if curv else "plug-in")
+        if rule not in ("plug-in", "shift"):
+            raise HnfUsageError(f"unknown sigma rule {rule!r}; choose plug-in or shift")
         return SigmaSearch(self.target, low, high, self.ratio, self.points, self.k, self.sampler, self.degree,
-                           self.method, self.seed, shift, self.per_point)
+                           self.method, self.seed, shift, self.per_point, rule)
 
     def ladder(self) -> list[float]:
         """The sigma values, geometric from ``low`` to at most ``high``."""
@@ -175,11 +188,13 @@ class SigmaChoice:
     """``(M,)`` each selection point's choice (adaptive)."""
     seconds: float = 0.0
     cached: bool = False
+    rule: str = "shift"
+    """How sigma followed from the curve: ``plug-in`` or ``shift`` (see :class:`SigmaSearch`)."""
 
     def report(self) -> dict[str, Any]:
         """JSON-ready summary (no per-point arrays)."""
         out = {"sigma": self.sigma, "target": self.target, "criterion_name": _criterion_name(self.target),
-               "argmin": self.argmin, "shift": self.shift, "at_bracket_end": self.at_bracket_end,
+               "argmin": self.argmin, "rule": self.rule, "shift": self.shift, "at_bracket_end": self.at_bracket_end,
                "curve": [{"sigma": s, "criterion": d} for s, d in zip(self.midpoints, self.criterion)],
                "ladder": self.ladder, "warnings": self.warnings, "seconds": self.seconds, "cached": self.cached}
         if self.point_sigma is not None:
@@ -230,6 +245,51 @@ def _differences(values: list[torch.Tensor], target: str) -> np.ndarray:
     return np.where(np.isfinite(d), d, np.nan)
 
 
+def _search_range(curve: np.ndarray) -> tuple[int, int]:
+    """``(peak, r)``: the criterion's noise peak and the start of its rising bias tail."""
+    finite = np.isfinite(curve)
+    low = np.where(finite, curve, np.inf)
+    r = len(low) - 1
+    while r > 0 and low[r - 1] < low[r]:
+        r -= 1
+    return int(np.argmax(np.where(finite, curve, -np.inf)[: r + 1])), r
+
+
+def _plug_in(mid: np.ndarray, curve: np.ndarray, q: float) -> float | None:
+    """The sigma minimising the error the criterion's shape implies (normals), or None.
+
+    Right of the noise peak, ``D = a sigma^beta + c sigma^-p`` is fitted in log space
+    (four parameters, least squares; beta in [0.5, 4], p in [0.05, 8]); the bias is then
+    ``a sigma^beta / (q^beta - 1)`` and the noise ``c sigma^-p / (1 - q^-p)``, and their
+    sum is minimised. The exponents come from the field itself, so no shift is calibrated.
+    """
+    from scipy.optimize import least_squares
+
+    peak, end = _search_range(curve)
+    keep = [i for i in range(peak, len(curve)) if np.isfinite(curve[i]) and curve[i] > 0]
+    if len(keep) < 5 or end <= peak:
+        return None
+    x = np.log(mid[keep])
+    x0 = x.mean()
+    y = np.log(curve[keep])
+
+    def model(theta: np.ndarray, xs: np.ndarray) -> np.ndarray:
+        la, beta, lc, p = theta
+        return np.logaddexp(la + beta * (xs - x0), lc - p * (xs - x0))
+
+    try:
+        fit = least_squares(lambda t: model(t, x) - y, x0=[y.min(), 2.0, y.min(), 1.0],
+                            bounds=([-50, 0.5, -50, 0.05], [50, 4.0, 50, 8.0]))
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    if not fit.success:
+        return None
+    la, beta, lc, p = fit.x
+    grid = np.linspace(x[0], x[-1], 400)
+    error = np.exp(la + beta * (grid - x0)) / (q**beta - 1) + np.exp(lc - p * (grid - x0)) / (1 - q**-p)
+    return float(np.exp(grid[int(np.argmin(error))]))
+
+
 def _search_index(high: np.ndarray, low: np.ndarray) -> int:
     """Index of the criterion's minimum between its noise peak and its bias tail.
 
@@ -265,6 +325,17 @@ def _refined_argmin(mid: np.ndarray, curve: np.ndarray) -> tuple[float, bool]:
     half = (x[2] - x[1]) / 2
     step = half * (y[0] - y[2]) / denom
     return float(np.exp(x[1] + np.clip(step, -half, half))), False
+
+
+def _choose(mid: np.ndarray, curve: np.ndarray, ladder: list[float], s: SigmaSearch) -> tuple[float, float, bool]:
+    """``(sigma, argmin D, at the bracket's end)`` by the rule of ``s`` (plug-in or shift)."""
+    argmin, at_end = _refined_argmin(mid, curve)
+    if at_end:
+        return (ladder[0] if argmin <= mid[0] else ladder[-1]), argmin, True
+    value = _plug_in(mid, curve, s.ratio) if s.rule == "plug-in" else None
+    if value is None:
+        value = s.shift * argmin
+    return float(np.clip(value, ladder[0], ladder[-1])), argmin, False
 
 
 def select_sigma(field: Field, points: torch.Tensor | None = None, options: SigmaSearch | None = None, *,
@@ -306,25 +377,22 @@ def select_sigma(field: Field, points: torch.Tensor | None = None, options: Sigm
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         curve = np.nanmean(diffs, axis=1)
-    argmin, at_end = _refined_argmin(mid, curve)
+    sigma, argmin, at_end = _choose(mid, curve, ladder, s)
     notes = []
     if at_end:
-        sigma = ladder[0] if argmin <= mid[0] else ladder[-1]
         notes.append(f"the sigma criterion has no minimum in [{ladder[0]:.3g}, {ladder[-1]:.3g}]; using the "
                      f"bracket's end {sigma:.3g}")
-    else:
-        sigma = float(np.clip(s.shift * argmin, ladder[0], ladder[-1]))
     choice = SigmaChoice(sigma=float(sigma), target=s.target, ladder=ladder, criterion=[float(c) for c in curve],
                          midpoints=[float(v) for v in mid], argmin=argmin, shift=float(s.shift),
-                         at_bracket_end=at_end, warnings=notes)
+                         at_bracket_end=at_end, warnings=notes, rule=s.rule)
     if s.per_point:
         choice.points = points.detach().double().cpu().numpy()
-        choice.point_sigma = _per_point_choice(choice.points, diffs, mid, ladder, s.shift, sigma)
+        choice.point_sigma = _per_point_choice(choice.points, diffs, mid, ladder, s, sigma)
     choice.seconds = time.perf_counter() - started
     return choice
 
 
-def _per_point_choice(pts: np.ndarray, diffs: np.ndarray, mid: np.ndarray, ladder: list[float], shift: float,
+def _per_point_choice(pts: np.ndarray, diffs: np.ndarray, mid: np.ndarray, ladder: list[float], s: SigmaSearch,
                       fallback: float) -> np.ndarray:
     from scipy.spatial import cKDTree
 
@@ -336,8 +404,8 @@ def _per_point_choice(pts: np.ndarray, diffs: np.ndarray, mid: np.ndarray, ladde
         local = np.nanmean(diffs[:, idx], axis=2)  # (L - 1, M)
     out = np.empty(len(pts))
     for i in range(len(pts)):
-        arg, at_end = _refined_argmin(mid, local[:, i])
-        out[i] = fallback if not np.isfinite(arg) else np.clip(shift * arg, ladder[0], ladder[-1])
+        value = _choose(mid, local[:, i], ladder, s)[0]
+        out[i] = value if np.isfinite(value) else fallback
     return out
 
 
