@@ -121,6 +121,11 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
             results = compute_curvature(ckpt.field, pts, quantity, opts, progress=update, sigma=point_sigma)
     seconds = time.perf_counter() - started
     source_points, datasets = to_source_frame(ckpt, pts, results, quantity)
+    if not str(out).lower().endswith((".h5", ".hdf5")):
+        # the fit's uncertainty goes to HDF5 only: the columns of the text, PLY and NPY outputs
+        # stay as they were (a per-point sigma, new with adaptive, goes everywhere)
+        for name in ("normal_uncertainty_deg", "mean_curvature_uncertainty"):
+            datasets.pop(name, None)
     report = {
         "command": kind, "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256,
         "output": out, "points": int(len(pts)), "points_from": origin,

@@ -162,7 +162,7 @@ class SigmaSearch:
         """The sigma values, geometric from ``low`` to at most ``high``."""
         s = self.resolved()
         count = int(math.floor(math.log(s.high / s.low) / math.log(s.ratio) + 1e-9)) + 1
-        return [s.low * s.ratio**j for j in range(count)]
+        return [min(s.low * s.ratio**j, s.high) for j in range(count)]
 
 
 @dataclass
