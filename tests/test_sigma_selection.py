@@ -232,10 +232,12 @@ def test_normals_auto_is_the_default_and_recorded(tiny, tmp_path, capsys):
         assert f["normal_uncertainty_deg"].shape == (64,)
         assert json.loads(f.attrs["sigma_selection"])["sigma"] == chosen
         assert f.attrs["sigma"] == chosen
-    # cached: a second run pays nothing and chooses the same
+    # cached beside the ground truth ($HNF_CACHE_DIR/sigma): a second run reads it and chooses the same
+    cache = list((tmp_path / "cache" / "sigma").glob("*.json"))
+    assert len(cache) == 1 and json.loads(cache[0].read_text())["choice"]["sigma"] == chosen
     code, stdout, _ = run_cli(["normals", tiny.checkpoint, "--points", tiny.points, "--k", "64", "-o", out,
                                "--force", "--json", "--quiet"], capsys)
-    assert json.loads(stdout)["sigma_selection"]["cached"] is True
+    assert json.loads(stdout)["sigma_selection"] == report["sigma_selection"]
 
 
 def test_explicit_sigma_is_unchanged(tiny, tmp_path, capsys):

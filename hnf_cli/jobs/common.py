@@ -253,6 +253,8 @@ def choose_sigma(ckpt: Any, opts: Any, target: str, reporter: Reporter, device: 
                          seed=opts.seed, per_point=adaptive)
     with reporter.status(f"choosing sigma ({opts.sigma_mode}, {target})"):
         choice = cached_select_sigma(ckpt.field, ckpt.sha256, search, dim=ckpt.config.dim, device=device)
+    if choice.cached:
+        reporter.note(f"sigma {choice.sigma:.4g} ({opts.sigma_mode}, {target}) from the cache")
     for note in choice.warnings:
         reporter.warn(note)
     return replace(opts, sigma=choice.sigma), choice

@@ -153,8 +153,8 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     if choice is not None:
         import json
 
-        # the file is a function of the inputs: no timing, no cache state (those are in the report)
-        stable = {k: v for k, v in choice.report().items() if k not in ("seconds", "cached")}
+        # the file is a function of the inputs: no timing (that is in the report)
+        stable = {k: v for k, v in choice.report().items() if k != "seconds"}
         attrs["sigma_selection"] = json.dumps(stable)
     write_output(out, points=source_points, values=datasets, attrs=attrs, force=force,
                  color_by="auto" if colormap else None)

@@ -192,11 +192,12 @@ class SigmaChoice:
     """How sigma followed from the curve: ``plug-in`` or ``shift`` (see :class:`SigmaSearch`)."""
 
     def report(self) -> dict[str, Any]:
-        """JSON-ready summary (no per-point arrays)."""
+        """JSON-ready summary (no per-point arrays; ``seconds`` is the original search's, also when
+        the choice came from the cache, so the same inputs give the same report)."""
         out = {"sigma": self.sigma, "target": self.target, "criterion_name": _criterion_name(self.target),
                "argmin": self.argmin, "rule": self.rule, "shift": self.shift, "at_bracket_end": self.at_bracket_end,
                "curve": [{"sigma": s, "criterion": d} for s, d in zip(self.midpoints, self.criterion)],
-               "ladder": self.ladder, "warnings": self.warnings, "seconds": self.seconds, "cached": self.cached}
+               "ladder": self.ladder, "warnings": self.warnings, "seconds": self.seconds}
         if self.point_sigma is not None:
             ps = self.point_sigma
             out["point_sigma"] = {"min": float(ps.min()), "median": float(np.median(ps)), "max": float(ps.max())}
