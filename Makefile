@@ -137,7 +137,7 @@ SIGMA_FIELDS ?= /work/fields
 bench-sigma: $(RUNS)/torus.ckpt
 	@mkdir -p $(BENCH_RESULTS)/sigma
 	$(BENCH_PY) benchmarks/bench_sigma.py --fields $(SIGMA_FIELDS) --meshes $(MESHES) --torus $(RUNS)/torus.ckpt \
-	  --compile --out $(BENCH_RESULTS)/sigma
+	  --out $(BENCH_RESULTS)/sigma
 
 $(RUNS)/torus.ckpt:
 	@mkdir -p $(RUNS)
