@@ -27,6 +27,7 @@ from hnf_cli.cli.options import (
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
 from hnf_cli.errors import HnfUsageError
+from hnf_cli.methods import METHODS
 
 
 @handle_errors
@@ -34,8 +35,9 @@ def finetune(
     checkpoint: FieldArg = None,
     output: Annotated[Path, typer.Option("--output", "-o", help="Fine-tuned checkpoint to write.")]
     = Path("tuned.ckpt"),
-    sigma: Annotated[Optional[float], typer.Option("--sigma", help="sigma of the polynomial-fit targets "
-                                                   "(normalised frame).")] = None,
+    sigma: Annotated[Optional[str], typer.Option("--sigma", help="sigma of the polynomial-fit targets "
+                                                 "(normalised frame; default 0.01), or auto (opt-in: chosen "
+                                                 "from the field).")] = None,
     sigmas: Annotated[Optional[str], typer.Option("--sigmas", help="Ensemble: comma-separated sigmas (the "
                                                   "paper: 1e-3 to 1e-2); the best member is kept.")] = None,
     target: Annotated[str, typer.Option("--target", help="polyfit or fd targets.")] = "polyfit",
@@ -87,7 +89,8 @@ def finetune(
 
     if sigma is not None and sigmas is not None:
         raise HnfUsageError("give --sigma or --sigmas, not both")
-    member_sigmas = parse_floats(sigmas, "--sigmas") if sigmas else ((sigma,) if sigma is not None else (1e-2,))
+    single = _sigma(sigma) if sigma is not None else METHODS["polyfit"].default
+    member_sigmas = parse_floats(sigmas, "--sigmas") if sigmas else (single,)
     member_hs = parse_floats(hs, "--hs") if hs else (2 / 128,)
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = finetune_field(checkpoint, output, sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
@@ -96,3 +99,13 @@ def finetune(
                             resume=resume, save_every=save_every, seed=seed, device=device,
                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
     emit_report(result.report, as_json=as_json, title="hnf finetune")
+
+
+def _sigma(text: str) -> float | str:
+    """--sigma: a number or auto."""
+    from hnf_cli.operators.bandwidth import parse_sigma
+
+    value = parse_sigma(text)
+    if value == "adaptive":
+        raise HnfUsageError("hnf finetune takes --sigma as a number or auto (one sigma per ensemble member)")
+    return value

@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from hnf_cli.cli.options import (
+    SIGMA_DEFAULT_TEXT,
     ChunkOpt,
     CompileOpt,
     ConfigOpt,
@@ -28,8 +29,9 @@ from hnf_cli.cli.options import (
     QuietOpt,
     SamplerOpt,
     SeedOpt,
-    SigmaOpt,
+    SigmaChoiceOpt,
     import_source,
+    sigma_settings,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors, stderr
 
@@ -41,7 +43,7 @@ def normals(
                                                   "sdf), .ply (nx ny nz), .npy, .csv/.xyz, or - for stdout. "
                                                   "Default CKPT-normals.h5.")] = None,
     method: MethodOpt = "polyfit",
-    sigma: SigmaOpt = 1e-2,
+    sigma: SigmaChoiceOpt = SIGMA_DEFAULT_TEXT,
     h: HOpt = 2 / 128,
     k: KOpt = 256,
     sampler: SamplerOpt = "iid",
@@ -72,8 +74,8 @@ def normals(
     from hnf_cli.jobs.query import query_normals
     from hnf_cli.query import OperatorOptions
 
-    options = OperatorOptions(method=method, sigma=sigma, h=h, k=k, sampler=sampler, degree=degree, samples=samples,
-                              seed=seed, chunk=chunk, max_memory_mb=max_memory)
+    options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, degree=degree,
+                              samples=samples, seed=seed, chunk=chunk, max_memory_mb=max_memory)
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = query_normals(checkpoint, output, options=options, points=points, n=n, mesh=mesh, device=device,
                            compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
@@ -90,7 +92,7 @@ def curvature(
                                           "hessian.")] = "mean",
     method: Annotated[str, typer.Option("--method", "-m", help="polyfit (quadratic fit) or fd (central-"
                                         "difference Hessian); ad is ~0 on ReLU hybrid fields.")] = "polyfit",
-    sigma: SigmaOpt = 1e-2,
+    sigma: SigmaChoiceOpt = SIGMA_DEFAULT_TEXT,
     h: Annotated[float, typer.Option("--h", help="Finite-difference step (fd), normalised frame.")] = 2 / 64,
     k: KOpt = 256,
     sampler: SamplerOpt = "iid",
@@ -119,8 +121,8 @@ def curvature(
     from hnf_cli.jobs.query import query_curvature
     from hnf_cli.query import OperatorOptions
 
-    options = OperatorOptions(method=method, sigma=sigma, h=h, k=k, sampler=sampler, seed=seed, chunk=chunk,
-                              max_memory_mb=max_memory)
+    options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, seed=seed,
+                              chunk=chunk, max_memory_mb=max_memory)
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = query_curvature(checkpoint, output, quantity=quantity, options=options, points=points, n=n, mesh=mesh,
                              device=device, compile_field=compile_field, force=force, colormap=not no_color,

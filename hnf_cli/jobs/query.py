@@ -19,6 +19,7 @@ from hnf_cli.jobs.common import (
     check_memory,
     check_reference_mesh,
     check_seed,
+    choose_sigma,
     evaluations_per_point,
     is_compiled,
     maybe_compiled,
@@ -108,13 +109,24 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     ckpt.field = maybe_compiled(ckpt.field, compile_field, (n if points is None else len(pts)) * per_point)
     if points is None:
         pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
+    opts, choice = choose_sigma(ckpt, opts, "curvature" if quantity else "normals", reporter, torch_device)
+    point_sigma = None
+    if choice is not None and opts.sigma_mode == "adaptive":
+        from hnf_cli.operators.bandwidth import sigma_at
+
+        point_sigma = sigma_at(choice, pts)
     with reporter.bar(kind, len(pts)) as update:
         if quantity is None:
-            results = compute_normals(ckpt.field, pts, opts, progress=update)
+            results = compute_normals(ckpt.field, pts, opts, progress=update, sigma=point_sigma)
         else:
-            results = compute_curvature(ckpt.field, pts, quantity, opts, progress=update)
+            results = compute_curvature(ckpt.field, pts, quantity, opts, progress=update, sigma=point_sigma)
     seconds = time.perf_counter() - started
     source_points, datasets = to_source_frame(ckpt, pts, results, quantity)
+    if not str(out).lower().endswith((".h5", ".hdf5")):
+        # the fit's uncertainty goes to HDF5 only: the columns of the text, PLY and NPY outputs
+        # stay as they were (a per-point sigma, new with adaptive, goes everywhere)
+        for name in ("normal_uncertainty_deg", "mean_curvature_uncertainty"):
+            datasets.pop(name, None)
     report = {
         "command": kind, "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256,
         "output": out, "points": int(len(pts)), "points_from": origin,
@@ -123,6 +135,8 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         "seconds": seconds, "points_per_second": len(pts) / max(seconds, 1e-9),
         "gradient_norm": gradient_norm_stats(results["gradient"]),
     }
+    if choice is not None:
+        report["sigma_selection"] = choice.report()
     accuracy = analytic_accuracy(ckpt, pts, results, quantity)
     if mesh is not None:
         accuracy = _mesh_accuracy(ckpt, mesh, source_points, datasets, quantity, reporter)
@@ -137,6 +151,12 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     attrs = {"command": kind, **opts.to_attrs(), "checkpoint_sha256": ckpt.sha256, "hnf_version": __version__,
              "frame": "source (mesh) frame; sigma and h in the normalised frame", "points_from": origin,
              **({"quantity": quantity} if quantity else {})}
+    if choice is not None:
+        import json
+
+        # the file is a function of the inputs: no timing (that is in the report)
+        stable = {k: v for k, v in choice.report().items() if k != "seconds"}
+        attrs["sigma_selection"] = json.dumps(stable)
     write_output(out, points=source_points, values=datasets, attrs=attrs, force=force,
                  color_by="auto" if colormap else None)
     if report_path is not None:
@@ -157,6 +177,14 @@ def _mesh_accuracy(ckpt: Any, mesh: Path, source_points: np.ndarray, datasets: d
     accuracy = {"reference": f"mesh {mesh} (closest point)", "normals": normal_metrics(datasets["normals"],
                                                                                        truth["normals"]),
                 "distance_to_mesh_mean": float(truth["distance"].mean())}
+    if "normal_uncertainty_deg" in datasets:
+        from scipy.stats import spearmanr
+
+        from hnf_cli.evaluation.metrics import angle_errors_deg
+
+        errors = angle_errors_deg(datasets["normals"], truth["normals"])
+        rho = spearmanr(datasets["normal_uncertainty_deg"], errors).statistic if len(errors) > 2 else float("nan")
+        accuracy["normal_uncertainty_spearman"] = float(rho)
     if quantity == "mean":
         # RRE in the normalised frame, as in the paper and `hnf evaluate`
         accuracy["mean_curvature"] = curvature_metrics(datasets["mean_curvature"] / ckpt.scale,
