@@ -351,11 +351,12 @@ def gaussian_autodiff_gradient(
     chunk: int | None = None,
     max_memory_mb: float | None = None,
     progress: Progress | None = None,
+    first_index: int = 0,
 ) -> torch.Tensor:
     """GAD: mean of the AD gradients at ``k`` samples from ``N(q, sigma^2 I)``.
 
     An unbiased estimate of the gradient of the field convolved with a Gaussian of
-    width ``sigma``.  ``sampler``/``seed``/``generator`` as for the polynomial fit.
+    width ``sigma``.  ``sampler``/``seed``/``generator``/``first_index`` as for the polynomial fit.
 
     Returns
     -------
@@ -375,7 +376,7 @@ def gaussian_autodiff_gradient(
     sigma = check_sigma(sigma)
     k = _check_count(k, "k")
     m = points.shape[1]
-    smp = make_sampler(sampler, k, m, seed=seed, generator=generator, device=points.device)
+    smp = make_sampler(sampler, k, m, seed=seed, generator=generator, device=points.device, first_index=first_index)
 
     def run(q: torch.Tensor, start: int) -> torch.Tensor:
         n = q.shape[0]
@@ -408,13 +409,15 @@ def stochastic_finite_difference_gradient(
     chunk: int | None = None,
     max_memory_mb: float | None = None,
     progress: Progress | None = None,
+    first_index: int = 0,
 ) -> torch.Tensor:
     """SFD (Deliot et al.): central differences along random unit directions.
 
     Each sample draws ``v`` uniformly on the unit sphere and estimates
     ``m * (f(q + h v) - f(q - h v)) / (2h) * v``; since ``E[v v^T] = I / m`` this is
     unbiased for the gradient (up to the O(h^2) FD error).  ``samples=1`` is SFD,
-    ``samples=256`` SFD_256 (the mean of 256 such estimates).
+    ``samples=256`` SFD_256 (the mean of 256 such estimates).  ``first_index``: global
+    index of ``points[0]`` (see :class:`~hnf_cli.operators.sampling.OffsetSampler`).
 
     Returns
     -------
@@ -436,7 +439,8 @@ def stochastic_finite_difference_gradient(
     h = _check_h(h)
     samples = _check_count(samples, "samples")
     m = points.shape[1]
-    smp = make_sampler("iid", samples, m, seed=seed, generator=generator, device=points.device)
+    smp = make_sampler("iid", samples, m, seed=seed, generator=generator, device=points.device,
+                       first_index=first_index)
 
     def run(q: torch.Tensor, start: int) -> torch.Tensor:
         n = q.shape[0]

@@ -61,6 +61,7 @@ def gradient(
     chunk: int | None = None,
     max_memory_mb: float | None = None,
     progress: Progress | None = None,
+    first_index: int = 0,
 ) -> torch.Tensor:
     """Gradient ``(N, m)`` of a scalar field by the named method.
 
@@ -79,6 +80,10 @@ def gradient(
         Seed of the stochastic methods (default 0: reproducible).
     chunk, max_memory_mb, progress
         Chunking, see :func:`~hnf_cli.operators.engine.run_chunked`.
+    first_index
+        Global index of ``points[0]`` when ``points`` is a slice (shard, streamed block)
+        of a larger query set: query ``i`` gets the random samples of query
+        ``first_index + i``, so slices reproduce the whole run bit for bit.
 
     Examples
     --------
@@ -105,6 +110,7 @@ def gradient(
             h=_need(h, "h", method),
             samples=1 if samples is None else samples,
             seed=seed,
+            first_index=first_index,
             **chunking,
         )
     if method == "gad":
@@ -116,6 +122,7 @@ def gradient(
             k=k,
             sampler=sampler,
             seed=seed,
+            first_index=first_index,
             **chunking,
         )
     if method == "polyfit":
@@ -128,6 +135,7 @@ def gradient(
             sampler=sampler,
             seed=seed,
             degree=degree,
+            first_index=first_index,
             **chunking,
         )
     raise _unknown("gradient method", method, GRADIENT_METHODS)
@@ -165,6 +173,7 @@ def curvature(
     chunk: int | None = None,
     max_memory_mb: float | None = None,
     progress: Progress | None = None,
+    first_index: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Second-order quantity of a scalar field and the gradient it used.
 
@@ -178,6 +187,8 @@ def curvature(
         ``"polyfit"`` (quadratic fit, needs ``sigma``; ``k`` must exceed
         ``(m+1)(m+2)/2``), ``"fd"`` (central-difference Hessian, needs ``h``) or
         ``"ad"`` (double backward; smooth fields only).
+    first_index
+        Global index of ``points[0]``, as for :func:`gradient`.
 
     Returns
     -------
@@ -234,6 +245,7 @@ def curvature(
             progress=progress,
             differentiable=False,
             post=post,
+            first_index=first_index,
         )
         return values, g
 

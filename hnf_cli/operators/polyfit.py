@@ -209,10 +209,12 @@ def fit_chunked(
     progress: Progress | None,
     differentiable: bool,
     post: Callable[[torch.Tensor], torch.Tensor | tuple[torch.Tensor, ...]],
+    first_index: int = 0,
 ) -> torch.Tensor | tuple[torch.Tensor, ...]:
     """Chunked polynomial fit; ``post`` maps each chunk's ``(n, p, r)`` float64
     coefficients (u-coordinates) to the chunk's outputs (used by the public fits and
     by the curvature dispatcher, which reduces each chunk to the requested quantity).
+    ``first_index``: global index of ``points[0]`` (see :class:`OffsetSampler`).
     """
     check_points(points)
     sigma = check_sigma(sigma)
@@ -223,7 +225,8 @@ def fit_chunked(
         stencil = stencil.detach().to(device=points.device, dtype=torch.float64)
         k = stencil.shape[0]
     _check_fit_args(degree, k, m)
-    smp = make_sampler(sampler, int(k), m, seed=seed, generator=generator, device=points.device)
+    smp = make_sampler(sampler, int(k), m, seed=seed, generator=generator, device=points.device,
+                       first_index=first_index)
     op = None
     if stencil is not None:
         op = shared_operator(stencil, degree)
@@ -364,11 +367,13 @@ def polyfit_gradient(
     max_memory_mb: float | None = None,
     progress: Progress | None = None,
     differentiable: bool = False,
+    first_index: int = 0,
 ) -> torch.Tensor:
     """Gradient of a scalar field from a local linear (or quadratic) fit.
 
     Parameters are those of :func:`polyfit_jacobian`; ``field`` must be scalar,
-    ``(M, m) -> (M,)`` or ``(M, 1)``.
+    ``(M, m) -> (M,)`` or ``(M, 1)``.  ``first_index``: global index of ``points[0]``
+    (a shard or streamed block draws the samples the whole run would).
 
     Returns
     -------
@@ -414,6 +419,7 @@ def polyfit_gradient(
         progress=progress,
         differentiable=differentiable,
         post=post,
+        first_index=first_index,
     )
 
 

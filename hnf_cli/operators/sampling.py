@@ -140,15 +140,23 @@ class OffsetSampler:
         Integer base seed (see :func:`resolve_seed`).
     device
         Device of the returned offsets.
+    first_index
+        Global index of local query 0: ``sampler(start, stop)`` returns the offsets of
+        global queries ``first_index + start .. first_index + stop - 1`` (a shard or a
+        streamed block of a larger query set draws what the whole run would).
     """
 
-    def __init__(self, name: str, k: int, m: int, *, seed: int, device: torch.device | str) -> None:
+    def __init__(self, name: str, k: int, m: int, *, seed: int, device: torch.device | str,
+                 first_index: int = 0) -> None:
         self.name = check_sampler(name)
         if k < 1:
             raise HnfUsageError(f"the number of samples k must be >= 1, got {k}")
         self.k, self.m, self.seed = int(k), int(m), int(seed)
         self.device = torch.device(device)
         self.block = block_queries(self.k)
+        if int(first_index) < 0:
+            raise HnfUsageError(f"first_index must be >= 0, got {first_index}")
+        self.first_index = int(first_index)
         self._cache: tuple[int, torch.Tensor] | None = None
         self._stencil: torch.Tensor | None = None
 
@@ -183,6 +191,7 @@ class OffsetSampler:
             return self.stencil.unsqueeze(0).expand(n, self.k, self.m)
         if n == 0:
             return torch.empty((0, self.k, self.m), dtype=torch.float64, device=self.device)
+        start, stop = start + self.first_index, stop + self.first_index
         first, last = start // self.block, (stop - 1) // self.block
         parts = []
         for b in range(first, last + 1):
@@ -201,8 +210,10 @@ def make_sampler(
     seed: int | None = None,
     generator: torch.Generator | None = None,
     device: torch.device | str = "cpu",
+    first_index: int = 0,
 ) -> OffsetSampler:
-    """Build an :class:`OffsetSampler`; ``seed``/``generator`` as in :func:`resolve_seed`.
+    """Build an :class:`OffsetSampler`; ``seed``/``generator`` as in :func:`resolve_seed`,
+    ``first_index`` as in :class:`OffsetSampler`.
 
     Examples
     --------
@@ -213,7 +224,7 @@ def make_sampler(
     (torch.Size([2, 8, 3]), torch.float64)
     """
     check_sampler(name)
-    return OffsetSampler(name, k, m, seed=resolve_seed(seed, generator), device=device)
+    return OffsetSampler(name, k, m, seed=resolve_seed(seed, generator), device=device, first_index=first_index)
 
 
 def offsets(
