@@ -83,19 +83,22 @@ def field_values(field: torch.nn.Module, points: torch.Tensor, chunk: int = 2**1
 
 
 def compute_normals(field: torch.nn.Module, points: torch.Tensor, opts: OperatorOptions,
-                    progress: Progress | None = None) -> dict[str, torch.Tensor]:
-    """Gradient (N, m), unit normals and field values at ``points`` (normalised frame)."""
+                    progress: Progress | None = None, first_index: int = 0) -> dict[str, torch.Tensor]:
+    """Gradient (N, m), unit normals and field values at ``points`` (normalised frame);
+    ``first_index``: global index of ``points[0]`` when they are a block of a larger set."""
     check_options(opts)
-    grad = gradient(field, points, **opts.gradient_options(), progress=progress)
+    grad = gradient(field, points, **opts.gradient_options(), progress=progress, first_index=first_index)
     return {"gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
             "sdf": field_values(field, points)}
 
 
 def compute_curvature(field: torch.nn.Module, points: torch.Tensor, quantity: str, opts: OperatorOptions,
-                      progress: Progress | None = None) -> dict[str, torch.Tensor]:
-    """A curvature quantity, the gradient of the same fit, normals and field values."""
+                      progress: Progress | None = None, first_index: int = 0) -> dict[str, torch.Tensor]:
+    """A curvature quantity, the gradient of the same fit, normals and field values
+    (``first_index`` as for :func:`compute_normals`)."""
     check_options(opts, quantity=quantity)
-    values, grad = curvature(field, points, quantity, **opts.curvature_options(), progress=progress)
+    values, grad = curvature(field, points, quantity, **opts.curvature_options(), progress=progress,
+                             first_index=first_index)
     return {quantity: values, "gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
             "sdf": field_values(field, points)}
 

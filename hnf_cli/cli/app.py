@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from hnf_cli import __version__
-from hnf_cli.cli import evaluate, finetune, mesh, query, render, train
+from hnf_cli.cli import evaluate, finetune, mesh, query, render, scale, train
 from hnf_cli.cli.support import (
     INTERRUPTED_MESSAGE,
     TERMINATED_MESSAGE,
@@ -50,6 +50,8 @@ app.command("evaluate")(evaluate.evaluate)
 app.command("sweep-sigma")(evaluate.sweep_sigma)
 app.command("render")(render.render)
 app.command("mesh")(mesh.mesh)
+app.command("merge")(scale.merge)
+app.command("batch")(scale.batch)
 
 # Typer's usage errors: click's ClickException, found through a public class so that the CLI needs
 # neither typer's private vendored click (typer >= 0.24) nor click itself (older typer)

@@ -26,6 +26,16 @@ SamplerOpt = Annotated[str, typer.Option("--sampler", help="iid (the paper's), s
                                          "shared (one Sobol stencil for all queries).")]
 PointsOpt = Annotated[Optional[str], typer.Option("--points", "-p", help="Query points in the mesh's frame: "
                                                   "PLY/OBJ vertices, NPY, HDF5, CSV/XYZ text, or - for stdin.")]
+QueryPointsOpt = Annotated[Optional[str], typer.Option(
+    "--points", "-p", help="Query points in the mesh's frame: HDF5 (.h5), Zarr store (.zarr) or .npy, read block by "
+    "block (into a .h5/.zarr/.npy output, memory does not grow with N); PLY/OBJ vertices, CSV/XYZ text or - (stdin) "
+    "are read whole.")]
+ShardOpt = Annotated[Optional[str], typer.Option("--shard", help="Only the I-th of N contiguous slices of the query "
+                                                 "points, e.g. 2/8 (join the outputs with `hnf merge`).")]
+WorkersOpt = Annotated[Optional[int], typer.Option("--workers", help="Run blocks of queries on a local Dask cluster "
+                                                   "of this many processes (one thread each, 127.0.0.1 only).")]
+SchedulerOpt = Annotated[Optional[str], typer.Option("--scheduler", help="Run blocks of queries on the Dask cluster "
+                                                     "at tcp://HOST:PORT (workers must see the checkpoint's path).")]
 NOpt = Annotated[int, typer.Option("--n", help="Without --points: this many points on the field's zero level "
                                    "set.")]
 ChunkOpt = Annotated[Optional[int], typer.Option("--chunk", help="Query points per chunk (default: from "

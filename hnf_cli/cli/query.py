@@ -20,11 +20,14 @@ from hnf_cli.cli.options import (
     MeshOpt,
     MethodOpt,
     NOpt,
-    PointsOpt,
+    QueryPointsOpt,
     QuietOpt,
     SamplerOpt,
+    SchedulerOpt,
     SeedOpt,
+    ShardOpt,
     SigmaOpt,
+    WorkersOpt,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors, stderr
 
@@ -44,7 +47,7 @@ def normals(
                                         "paper, 2 quadratic).")] = 1,
     samples: Annotated[int, typer.Option("--samples", help="Random directions averaged by sfd (256 gives "
                                          "SFD_256).")] = 1,
-    points: PointsOpt = None,
+    points: QueryPointsOpt = None,
     n: NOpt = 4096,
     mesh: MeshOpt = None,
     chunk: ChunkOpt = None,
@@ -55,6 +58,9 @@ def normals(
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
+    shard: ShardOpt = None,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Surface normals of a field by the polynomial fit or a baseline operator.
 
@@ -66,7 +72,8 @@ def normals(
     options = OperatorOptions(method=method, sigma=sigma, h=h, k=k, sampler=sampler, degree=degree, samples=samples,
                               seed=seed, chunk=chunk, max_memory_mb=max_memory)
     result = query_normals(checkpoint, output, options=options, points=points, n=n, mesh=mesh, device=device,
-                           compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
+                           compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet),
+                           shard=shard, workers=workers, scheduler=scheduler)
     _print_report(result, "normals", as_json)
 
 
@@ -84,7 +91,7 @@ def curvature(
     h: Annotated[float, typer.Option("--h", help="Finite-difference step (fd), normalised frame.")] = 2 / 64,
     k: KOpt = 256,
     sampler: SamplerOpt = "iid",
-    points: PointsOpt = None,
+    points: QueryPointsOpt = None,
     n: NOpt = 4096,
     mesh: MeshOpt = None,
     chunk: ChunkOpt = None,
@@ -96,6 +103,9 @@ def curvature(
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
+    shard: ShardOpt = None,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Curvature (mean, Gaussian, principal), Laplacian or Hessian of a field.
 
@@ -109,7 +119,7 @@ def curvature(
                               max_memory_mb=max_memory)
     result = query_curvature(checkpoint, output, quantity=quantity, options=options, points=points, n=n, mesh=mesh,
                              device=device, compile_field=compile_field, force=force, colormap=not no_color,
-                             reporter=ConsoleReporter(quiet))
+                             reporter=ConsoleReporter(quiet), shard=shard, workers=workers, scheduler=scheduler)
     _print_report(result, "curvature", as_json)
 
 

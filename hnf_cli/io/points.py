@@ -10,6 +10,7 @@ Supported inputs (chosen by the file extension, case-insensitive):
   duplicated corners are merged).
 - ``.npy``: a 2D array of shape ``(N, dim)``.
 - ``.h5``, ``.hdf5``: the dataset ``points``, or else the only 2D dataset.
+- ``.zarr``: a Zarr directory store (an array, or a group with array ``points``).
 - ``.csv``, ``.xyz``, ``.txt``: a text table separated by whitespace and/or
   commas, optional header line, ``#`` comment lines; the first ``dim``
   columns are used.
@@ -81,6 +82,10 @@ def read_points(path: str | Path, *, dim: int = 3) -> np.ndarray:
         return _read_stdin(dim)
     path = Path(path)
     suffix = path.suffix.lower()
+    if suffix == ".zarr":  # a Zarr directory store (read block by block by hnf_cli.io.point_stream)
+        from hnf_cli.io.point_stream import read_zarr
+
+        return read_zarr(path, dim=dim)
     if not path.exists():
         raise HnfFileNotFoundError(f"points file {path} does not exist; check the path")
     if path.is_dir():

@@ -45,26 +45,34 @@ class QueryReport:
 
 def query_normals(checkpoint: str | Path, output: str | None = None, *, options: Any = None,
                   points: str | None = None, n: int = 4096, mesh: Path | None = None, device: str = "cpu",
-                  compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT) -> QueryReport:
+                  compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT,
+                  shard: str | None = None, workers: int | None = None, scheduler: str | None = None) -> QueryReport:
     """Normals of a checkpoint's field at ``points`` (a file, mesh frame) or ``n`` points on its zero
-    level set, by ``options`` (:class:`~hnf_cli.query.OperatorOptions`; lengths in the normalised frame)."""
+    level set, by ``options`` (:class:`~hnf_cli.query.OperatorOptions`; lengths in the normalised frame).
+
+    ``shard`` (``"I/N"``), ``workers`` (a local Dask cluster) or ``scheduler`` (a Dask address),
+    or an HDF5 / Zarr / ``.npy`` points file into such an output, run block by block
+    (:mod:`hnf_cli.jobs.stream`)."""
     return _query("normals", Path(checkpoint), output, points, n, options, None, device, force, reporter,
-                  mesh=mesh, compile_field=compile_field)
+                  mesh=mesh, compile_field=compile_field, scale_out=(shard, workers, scheduler))
 
 
 def query_curvature(checkpoint: str | Path, output: str | None = None, *, quantity: str = "mean",
                     options: Any = None, points: str | None = None, n: int = 4096, mesh: Path | None = None,
                     device: str = "cpu", compile_field: bool | None = None, force: bool = False,
-                    colormap: bool = True, reporter: Reporter = SILENT) -> QueryReport:
+                    colormap: bool = True, reporter: Reporter = SILENT, shard: str | None = None,
+                    workers: int | None = None, scheduler: str | None = None) -> QueryReport:
     """Curvature ``quantity`` (mean, gaussian, laplacian, principal, hessian) of a checkpoint's field,
-    in the source frame's units, at the points :func:`query_normals` would use."""
+    in the source frame's units, at the points :func:`query_normals` would use (``shard``,
+    ``workers``, ``scheduler`` as there)."""
     return _query("curvature", Path(checkpoint), output, points, n, options, quantity, device, force, reporter,
-                  colormap=colormap, mesh=mesh, compile_field=compile_field)
+                  colormap=colormap, mesh=mesh, compile_field=compile_field, scale_out=(shard, workers, scheduler))
 
 
 def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, n: int, opts: Any,
            quantity: str | None, device: str, force: bool, reporter: Reporter, colormap: bool = True,
-           mesh: Path | None = None, compile_field: bool | None = None) -> QueryReport:
+           mesh: Path | None = None, compile_field: bool | None = None,
+           scale_out: tuple[str | None, int | None, str | None] = (None, None, None)) -> QueryReport:
     """Shared body of `normals` and `curvature`: points, operator, frames, files, report."""
     from hnf_cli import __version__
     from hnf_cli.fields.checkpoint import load_checkpoint
@@ -92,6 +100,12 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     if mesh is not None:
         check_reference_mesh(mesh)
     out = output if output is not None else f"{checkpoint.stem}-{kind}.h5"
+    if _streamed(out, points, mesh, scale_out, force):  # block by block (issue 19)
+        from hnf_cli.jobs.stream import parse_shard, stream_query
+
+        shard, workers, scheduler = scale_out
+        return stream_query(kind, checkpoint, out, points, n, opts, quantity, device, force, reporter, compile_field,
+                            shard=parse_shard(shard), workers=workers, scheduler=scheduler)
     to_stdout = out == "-"
     report_path = None if to_stdout else Path(out).with_suffix(".report.json")
     if not to_stdout:
@@ -142,6 +156,25 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         write_json_report(report_path, report, force=force)
         report["report"] = str(report_path)
     return QueryReport(output=out, report_path=report_path, points=source_points, values=datasets, report=report)
+
+
+def _streamed(out: str, points: str | None, mesh: Path | None, scale_out: tuple, force: bool) -> bool:
+    """Whether the query runs block by block; checks its outputs first (see :mod:`hnf_cli.jobs.stream`)."""
+    from hnf_cli.io.atomic import check_output_path
+    from hnf_cli.jobs.stream import check_stream_request, parse_shard, wants_stream
+
+    shard, workers, scheduler = scale_out
+    parse_shard(shard)
+    check_stream_request(out, mesh, shard, workers, scheduler)
+    if not wants_stream(points, out, mesh, shard, workers, scheduler):
+        return False
+    if Path(out).suffix.lower() == ".zarr" and Path(out).is_dir():  # an existing Zarr store
+        if not force:
+            raise HnfUsageError(f"output {out} exists; pass --force to overwrite")
+    else:
+        check_output_path(out, force)
+    check_output_path(Path(out).with_suffix(".report.json"), force)
+    return True
 
 
 def _mesh_accuracy(ckpt: Any, mesh: Path, source_points: np.ndarray, datasets: dict, quantity: str | None,
