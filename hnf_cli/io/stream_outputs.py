@@ -219,14 +219,14 @@ def read_output(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
             import h5py
 
             f = h5py.File(path, "r")
-            cols = {name: f[name] for name in f if isinstance(f[name], h5py.Dataset)}
+            cols = _ordered({name: f[name] for name in f if isinstance(f[name], h5py.Dataset)})
             attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
             return cols, {**attrs, "__close__": f.close}
         if suffix == ".zarr":
             import zarr
 
             g = zarr.open_group(store=str(path), mode="r")
-            cols = {name: arr for name, arr in g.arrays()}
+            cols = _ordered(dict(g.arrays()))
             return cols, {**dict(g.attrs), "__close__": lambda: None}
     except HnfError:
         raise
@@ -234,6 +234,15 @@ def read_output(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
         raise HnfError(f"cannot read shard {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
                        ) from exc
     raise HnfUsageError(f"cannot merge {path}: shards must be .h5, .hdf5 or .zarr outputs of --shard")
+
+
+def _ordered(cols: dict[str, Any]) -> dict[str, Any]:
+    """Columns in the order the query jobs write them (stores list them by name): points, the
+    curvature value, normals, sdf, then any other."""
+    from hnf_cli.query import QUANTITY_DATASET
+
+    rank = {"points": 0, **{name: 1 for name in QUANTITY_DATASET.values()}, "normals": 2, "sdf": 3}
+    return dict(sorted(cols.items(), key=lambda item: (rank.get(item[0], 4), item[0])))
 
 
 def merge_outputs(shards: list[str | Path], output: str | Path, *, force: bool = False, block: int = 2**16
@@ -273,12 +282,12 @@ def merge_outputs(shards: list[str | Path], output: str | Path, *, force: bool =
             if first != expect:
                 gap = "overlaps the previous shard" if first < expect else f"leaves rows {expect}..{first - 1} out"
                 raise HnfError(f"{path} starts at query {first}: it {gap}; pass every shard of the run once")
-            expect = first + len(cols["points"])
+            expect = first + int(cols["points"].shape[0])
         if expect != total:
             raise HnfError(f"the shards cover queries 0..{expect - 1} of {total}; shards are missing")
         with stream_output(output, total, attrs=base, force=force) as writer:
             for _, cols, _ in opened:
-                rows = len(cols["points"])
+                rows = int(cols["points"].shape[0])
                 for lo in range(0, rows, block):
                     hi = min(lo + block, rows)
                     writer.write(writer.rows, {name: np.asarray(cols[name][lo:hi]) for name in names})
