@@ -35,7 +35,7 @@ def check_scheduler_address(address: str) -> str:
 @contextlib.contextmanager
 def connect(*, workers: int | None = None, scheduler: str | None = None) -> Iterator[Any]:
     """A ``distributed.Client``: on a new local cluster of ``workers`` processes (one thread
-    each, 127.0.0.1, no dashboard), closed on exit, or on the scheduler at ``scheduler``."""
+    each; it and its dashboard listen on 127.0.0.1 only), closed on exit, or on the scheduler at ``scheduler``."""
     try:
         from distributed import Client, LocalCluster
     except ImportError as exc:  # pragma: no cover - dask[distributed] is a dependency
@@ -55,8 +55,7 @@ def connect(*, workers: int | None = None, scheduler: str | None = None) -> Iter
     if workers is None or workers < 1:
         raise HnfUsageError(f"--workers must be a positive number of processes, got {workers}")
     cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=logging.ERROR,
-                           worker_dashboard_address=None)
+                           dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     try:
         client = Client(cluster)
         try:
