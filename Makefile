@@ -130,6 +130,19 @@ bench-mesh: $(BENCH_CKPT_DEP)
 	@mkdir -p $(BENCH_RESULTS)
 	$(BIN)/python benchmarks/bench_mesh.py --checkpoint $(BENCH_CKPT) --mesh $(BENCH_MESH) --out $(BENCH_RESULTS)/mesh $(BENCH_MESH_OPTS)
 
+## bench-scale: scaling out (issue 19): peak RSS of `hnf normals --points pts.h5` at 2^16 and 2^24
+## queries, --workers 2 vs --workers 1 on 2^20 queries, per-task overhead, a model of a cluster
+## (not part of make bench; a shared machine pollutes the throughput: note the load average)
+ifeq ($(BENCH_QUICK),1)
+BENCH_SCALE_OPTS := --quick --workdir $(RUNS)/bench-scale-quick
+else
+BENCH_SCALE_OPTS := --workdir $(RUNS)/bench-scale
+endif
+.PHONY: bench-scale
+bench-scale: $(BENCH_CKPT_DEP)
+	@mkdir -p $(BENCH_RESULTS)
+	$(BIN)/python benchmarks/bench_scale.py --checkpoint $(BENCH_CKPT) --out $(BENCH_RESULTS)/scale $(BENCH_SCALE_OPTS)
+
 ## bench-summary: reassemble benchmarks/results/bench.md from the parts already run
 bench-summary:
 	$(BENCH_PY) benchmarks/summary.py --results $(BENCH_RESULTS) $(BENCH_SUMMARY_OPTS)
@@ -180,7 +193,24 @@ AUX_SWEEP  := --eval-points 1024 --fine 0
 EVAL_OPTS  := --eval-points 8192 --mc-resolution 128
 endif
 
+# ENGINE=dask: the missing fields are trained first as one `hnf batch` (Dask tasks on a local
+# cluster of WORKERS processes, one thread each), then the per-shape steps run as usual
+ENGINE  ?=
+WORKERS ?= 2
+ifeq ($(ENGINE),dask)
+table1: table1-dask-train
+endif
 table1: $(T1)/table1.md
+
+## table1-dask-train: the fields of Table 1 not trained yet, as one `hnf batch` on WORKERS processes
+## (what `make table1 ENGINE=dask` runs first)
+.PHONY: table1-dask-train
+table1-dask-train:
+	@mkdir -p $(T1)
+	@: > $(T1)/train-jobs.txt
+	@$(foreach s,$(SHAPES),$(if $(wildcard $(T1)/$(s).ckpt),,echo "hnf train $(MESHES)/$(s).obj -o $(T1)/$(s).ckpt \
+	  --arch $(ARCH) $(TRAIN_OPTS) --force --quiet" >> $(T1)/train-jobs.txt;))
+	if grep -q . $(T1)/train-jobs.txt; then $(BIN)/hnf batch $(T1)/train-jobs.txt --workers $(WORKERS) --force; fi
 
 # keep trained fields: make would otherwise delete them as intermediate files
 .PRECIOUS: $(T1)/%.ckpt

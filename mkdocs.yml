@@ -29,5 +29,6 @@ nav:
   - Reproducing the paper: reproducing-the-paper.md
   - Benchmarks: benchmarks.md
   - Applications: applications.md
+  - Scaling out: scaling.md
   - Exit codes: exit-codes.md
   - Architecture: architecture.md

@@ -31,16 +31,34 @@ def _run_block(fn: Callable[..., Any], run_id: str, job: Any, start: int, points
     return result
 
 
+def _warm(prepare: Callable[[Any], Any], job: Any) -> float:
+    started = time.perf_counter()
+    prepare(job)
+    return time.perf_counter() - started
+
+
 def map_blocks(client: Any, fn: Callable[..., Any], job: Any, ranges: list[tuple[int, int]],
-               read: Callable[[int, int], Any], consume: Callable[[Any], None], window: int | None = None
-               ) -> dict[str, Any]:
+               read: Callable[[int, int], Any], consume: Callable[[Any], None], window: int | None = None,
+               prepare: Callable[[Any], Any] | None = None) -> dict[str, Any]:
     """Run ``fn(job, a, read(a, b))`` for each ``(a, b)`` of ``ranges`` on the cluster; call
-    ``consume(result)`` in the order of ``ranges``. Returns the engine part of the report:
-    scheduler, workers, blocks per worker, retried blocks and per-task seconds."""
-    from distributed import as_completed
+    ``consume(result)`` in the order of ``ranges``. ``prepare(job)`` (e.g. loading the
+    checkpoint) runs first as one task per worker, so blocks do not pay for it (a worker that
+    joins later prepares on its first block). Returns the engine part of the report:
+    scheduler, workers, blocks per worker, retried blocks, preparation and per-task seconds."""
+    from distributed import as_completed, wait
 
     run_id = secrets.token_hex(6)
-    nworkers = max(1, len(client.scheduler_info().get("workers", {})))
+    addresses = sorted(client.scheduler_info().get("workers", {}))
+    nworkers = max(1, len(addresses))
+    prepare_seconds = 0.0
+    if prepare is not None and addresses:
+        started = time.perf_counter()
+        warm = [client.submit(_warm, prepare, job, workers=[a], allow_other_workers=False, pure=False,
+                              key=f"hnf-prepare-{run_id}-{i}") for i, a in enumerate(addresses)]
+        wait(warm)
+        for future in warm:
+            future.result()  # a checkpoint that cannot be loaded fails here, once
+        prepare_seconds = time.perf_counter() - started
     window = window or 2 * nworkers + 2
     futures: dict[Any, int] = {}
     pending = iter(enumerate(ranges))
@@ -77,4 +95,5 @@ def map_blocks(client: Any, fn: Callable[..., Any], job: Any, ranges: list[tuple
     retried = sorted(start for start, count in starts.items() if count > 1)
     return {"engine": "dask", "scheduler": client.scheduler.address, "workers": nworkers,
             "blocks_per_worker": dict(per_worker), "retried_blocks": retried,
-            "task_seconds_mean": task_seconds / max(len(ranges), 1), "wall_seconds": wall}
+            "prepare_seconds": prepare_seconds, "task_seconds_mean": task_seconds / max(len(ranges), 1),
+            "wall_seconds": wall}

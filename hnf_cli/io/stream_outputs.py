@@ -49,8 +49,11 @@ STREAM_OUTPUT_EXTENSIONS: tuple[str, ...] = (".h5", ".hdf5", ".zarr", ".npy")
 SHARD_ATTRS: tuple[str, ...] = ("shard", "first_index", "total_points")
 """Attributes a ``--shard`` output carries (and :func:`merge_outputs` removes)."""
 
-CHUNK_BYTES = 2**20
+CHUNK_BYTES = 2**18
 """Target size of one stored chunk (HDF5 / Zarr), in bytes."""
+HDF5_CACHE_BYTES = 2**24
+"""HDF5 chunk cache of a streamed file: partly written chunks stay in it (with h5py's 1 MiB
+default each small block rewrote, i.e. decompressed and recompressed, a whole chunk)."""
 
 
 def _chunk_rows(tail: tuple[int, ...]) -> int:
@@ -104,7 +107,7 @@ class StreamWriter:
         if self.suffix in (".h5", ".hdf5"):
             import h5py
 
-            self._h5 = h5py.File(self.tmp, "w")
+            self._h5 = h5py.File(self.tmp, "w", rdcc_nbytes=HDF5_CACHE_BYTES)
             for name, values in cols.items():
                 tail = values.shape[1:]
                 self._h5.create_dataset(name, shape=(0, *tail), maxshape=(None, *tail), dtype=values.dtype,

@@ -218,7 +218,8 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
                 from hnf_cli.distributed.tasks import map_blocks
 
                 with connect(workers=workers, scheduler=scheduler) as client:
-                    engine = map_blocks(client, compute_block, job, ranges, source.read, consume)
+                    engine = map_blocks(client, compute_block, job, ranges, source.read, consume,
+                                        prepare=_checkpoint)
         seconds = time.perf_counter() - started
     report: dict[str, Any] = {
         "command": kind, "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "output": out,
