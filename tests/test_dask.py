@@ -146,3 +146,19 @@ def test_workers_option_starts_and_stops_a_local_cluster(setup, capsys):
     out, report = _run(setup, capsys, "w1.h5", "--chunk", "256", "--workers", "1")
     assert out.read_bytes() == local.read_bytes()
     assert report["streamed"]["scheduler"].startswith("tcp://127.0.0.1:")
+
+
+def test_mesh_marching_cubes_on_dask_gives_the_same_mesh(setup, capsys, cluster):
+    import trimesh
+
+    tf, folder = setup
+    args = ["mesh", tf.checkpoint, "--resolution", "32", "--k", "16", "--quiet", "--json"]
+    code, out, err = run_cli([*args, "-o", folder / "local-mesh.ply"], capsys)
+    assert code == 0, err
+    code, out, err = run_cli([*args, "-o", folder / "dask-mesh.ply", "--scheduler", cluster[0].scheduler_address],
+                             capsys)
+    assert code == 0, err
+    extraction = json.loads(out)["extraction"]
+    assert extraction["engine"] == "dask" and sum(extraction["blocks_per_worker"].values()) >= 1
+    assert (folder / "dask-mesh.ply").read_bytes() == (folder / "local-mesh.ply").read_bytes()
+    assert len(trimesh.load(folder / "dask-mesh.ply").faces) > 0

@@ -144,6 +144,7 @@ def test_streamed_curvature_shards(setup, capsys):
 @pytest.mark.parametrize("extra,code,needles", [
     (["--shard", "0/2"], 2, ["--shard", "1 <= I <= N"]),
     (["--shard", "two"], 2, ["--shard", "I/N"]),
+    (["--shard", "1/6"], 2, ["holds no queries", "5 blocks"]),
     (["--workers", "0"], 2, ["--workers", "positive"]),
     (["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], 2, ["either"]),
     (["--scheduler", "localhost"], 2, ["tcp://"]),

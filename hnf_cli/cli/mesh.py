@@ -19,8 +19,10 @@ from hnf_cli.cli.options import (
     MemOpt,
     QuietOpt,
     SamplerOpt,
+    SchedulerOpt,
     SeedOpt,
     SigmaOpt,
+    WorkersOpt,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
 from hnf_cli.methods import METHODS
@@ -55,6 +57,8 @@ def mesh(
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Extract the field's surface (block-wise marching cubes) with operator normals per vertex.
 
@@ -68,5 +72,6 @@ def mesh(
     options = MeshOptions(resolution=resolution, normals=normals, curvature=curvature, snap=snap, color=color,
                           operator=operator)
     result = mesh_checkpoint(checkpoint, output, options=options, reference=reference, device=device,
-                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet))
+                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet),
+                             workers=workers, scheduler=scheduler)
     emit_report(result.report, as_json=as_json, title="hnf mesh")

@@ -48,7 +48,7 @@ def map_blocks(client: Any, fn: Callable[..., Any], job: Any, ranges: list[tuple
     from distributed import as_completed, wait
 
     run_id = secrets.token_hex(6)
-    addresses = sorted(client.scheduler_info().get("workers", {}))
+    addresses = sorted(client.nthreads())  # every worker (scheduler_info() may list only a few)
     nworkers = max(1, len(addresses))
     prepare_seconds = 0.0
     if prepare is not None and addresses:
@@ -76,22 +76,34 @@ def map_blocks(client: Any, fn: Callable[..., Any], job: Any, ranges: list[tuple
         futures[future] = index
         return future
 
-    queue = as_completed([f for f in (submit() for _ in range(window)) if f is not None])
+    starts: Counter[int] = Counter()
+
+    def on_event(event: tuple[float, dict]) -> None:  # runs in the client's event loop
+        if event[1].get("run") == run_id:
+            starts[event[1]["start"]] += 1
+
+    client.subscribe_topic(BLOCK_EVENT, on_event)  # a subscription is not capped like get_events' log
     per_worker: Counter[str] = Counter()
     task_seconds = 0.0
-    for future in queue:
-        result = future.result()  # re-raises a task's error (HnfError and friends) here
-        done[futures.pop(future)] = result
-        per_worker[result.host] += 1
-        task_seconds += result.seconds
-        while next_index in done:
-            consume(done.pop(next_index))
-            next_index += 1
-            new = submit()
-            if new is not None:
-                queue.add(new)
+    try:
+        queue = as_completed([f for f in (submit() for _ in range(window)) if f is not None])
+        for future in queue:
+            result = future.result()  # re-raises a task's error (HnfError and friends) here
+            done[futures.pop(future)] = result
+            per_worker[result.host] += 1
+            task_seconds += result.seconds
+            while next_index in done:
+                consume(done.pop(next_index))
+                next_index += 1
+                new = submit()
+                if new is not None:
+                    queue.add(new)
+    finally:
+        client.unsubscribe_topic(BLOCK_EVENT)
     wall = time.perf_counter() - started
-    starts = Counter(msg["start"] for _, msg in client.get_events(BLOCK_EVENT) if msg.get("run") == run_id)
+    for start, count in Counter(msg["start"] for _, msg in client.get_events(BLOCK_EVENT)
+                                if msg.get("run") == run_id).items():
+        starts[start] = max(starts[start], count)  # events the subscription had not delivered yet
     retried = sorted(start for start, count in starts.items() if count > 1)
     return {"engine": "dask", "scheduler": client.scheduler.address, "workers": nworkers,
             "blocks_per_worker": dict(per_worker), "retried_blocks": retried,

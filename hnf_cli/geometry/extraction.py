@@ -82,27 +82,59 @@ def _evaluate(field: Field, points: torch.Tensor, device: torch.device | str, ch
     return out
 
 
-def _block_values(field: Field, axis: torch.Tensor, kept: np.ndarray, corners: list, his: list,
-                  device: torch.device | str, batch: int = 2**16):
-    """Yield ``(count, block index, values)`` for the kept blocks, evaluating several blocks'
-    samples in one field call (small blocks alone would spend more time in per-call overhead
-    than in the field)."""
-    group: list[tuple[int, torch.Tensor]] = []
-    size = done = 0
+def block_layout(resolution: int, block: int) -> tuple[list, list]:
+    """Lower and upper grid corners (cell indices) of the blocks of a ``resolution``^3 grid."""
+    cells = resolution - 1
+    starts = list(range(0, cells, block))
+    corners = [(i, j, k) for i in starts for j in starts for k in starts]
+    return corners, [tuple(min(s + block, cells) for s in c) for c in corners]
+
+
+def block_groups(kept: np.ndarray, corners: list, his: list, batch: int = 2**16) -> list[list[int]]:
+    """The kept blocks in groups of about ``batch`` samples: one field call per group (small
+    blocks alone would spend more time in per-call overhead than in the field). A group is
+    the unit of work of :func:`mesh_group`, on this process or a Dask worker."""
+    groups: list[list[int]] = []
+    group: list[int] = []
+    size = 0
     for position, index in enumerate(kept):
-        points = _block_points(axis, corners[index], his[index])
-        group.append((index, points))
-        size += len(points)
-        if size < batch and position + 1 < len(kept):
-            continue
-        values = _evaluate(field, torch.cat([pts for _, pts in group]), device)
-        start = 0
-        for block_index, pts in group:
-            shape = tuple(b - a + 1 for a, b in zip(corners[block_index], his[block_index]))
-            done += 1
-            yield done, block_index, values[start:start + len(pts)].reshape(shape)
-            start += len(pts)
-        group, size = [], 0
+        group.append(int(index))
+        size += math.prod(b - a + 1 for a, b in zip(corners[index], his[index]))
+        if size >= batch or position + 1 == len(kept):
+            groups.append(group)
+            group, size = [], 0
+    return groups
+
+
+def mesh_group(field: Field, resolution: int, block: int, group: list[int], device: torch.device | str = "cpu"
+               ) -> list[tuple[int, int, bool, tuple | None]]:
+    """Marching cubes of one group of blocks: per block ``(index, samples, finite, mesh)``,
+    ``mesh`` = ``(positions, edge keys, faces)`` in grid-index units or None (no crossing).
+    The same group gives the same bits wherever it runs (one field call on the same samples)."""
+    from skimage.measure import marching_cubes
+
+    axis = grid_axis(resolution)
+    corners, his = block_layout(resolution, block)
+    points = [_block_points(axis, corners[i], his[i]) for i in group]
+    values = _evaluate(field, torch.cat(points), device)
+    out: list[tuple[int, int, bool, tuple | None]] = []
+    start = 0
+    for index, pts in zip(group, points):
+        shape = tuple(b - a + 1 for a, b in zip(corners[index], his[index]))
+        v = values[start:start + len(pts)].reshape(shape)
+        start += len(pts)
+        finite = bool(np.isfinite(v).all())
+        mesh = None
+        if finite and v.min() < 0 < v.max():
+            verts, faces, _, _ = marching_cubes(v, level=0.0)
+            positions, keys = _grid_edge_vertices(verts, v, corners[index], resolution)
+            mesh = (positions, keys, faces.astype(np.int64))
+        out.append((index, v.size, finite, mesh))
+    return out
+
+
+RunGroups = Callable[[list, Callable[[list], None]], object]
+"""``run(groups, consume)``: calls ``consume(mesh_group(..., group))`` for each group, in order."""
 
 
 def _block_points(axis: torch.Tensor, lo: tuple[int, int, int], hi: tuple[int, int, int]) -> torch.Tensor:
@@ -112,7 +144,8 @@ def _block_points(axis: torch.Tensor, lo: tuple[int, int, int], hi: tuple[int, i
 
 def extract_surface(field: Field, resolution: int = 256, *, block: int = DEFAULT_BLOCK,
                     lipschitz: float = DEFAULT_LIPSCHITZ, device: torch.device | str = "cpu",
-                    progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray, ExtractionStats]:
+                    progress: Progress | None = None, run_groups: RunGroups | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, ExtractionStats]:
     """Zero level set of ``field`` on a ``resolution``^3 grid over [-1, 1]^3, block by block.
 
     Parameters
@@ -127,6 +160,10 @@ def extract_surface(field: Field, resolution: int = 256, *, block: int = DEFAULT
         Bound on the field's gradient norm used to skip blocks (see the module doc).
     progress
         Called as ``progress(blocks_done, blocks_total)``.
+    run_groups
+        How the groups of blocks (:func:`block_groups`) are meshed: None on this process,
+        else e.g. Dask tasks (``hnf mesh --workers``); see :data:`RunGroups`. The result is
+        the same bit for bit.
 
     Returns
     -------
@@ -141,17 +178,12 @@ def extract_surface(field: Field, resolution: int = 256, *, block: int = DEFAULT
     >>> bool(abs(np.linalg.norm(v, axis=1) - 0.5).max() < 0.01), stats.blocks_skipped > 0
     (True, True)
     """
-    from skimage.measure import marching_cubes
-
     check_resolution(resolution)
     if block < 2:
         raise HnfUsageError(f"block must be at least 2 cells, got {block}")
-    axis = grid_axis(resolution)
     cells = resolution - 1
     spacing = 2.0 / cells
-    starts = list(range(0, cells, block))
-    corners = [(i, j, k) for i in starts for j in starts for k in starts]
-    his = [tuple(min(s + block, cells) for s in c) for c in corners]
+    corners, his = block_layout(resolution, block)
     # coarse pass: one value per block, at its centre
     centres = torch.tensor([[(-1.0 + spacing * (a + b) / 2) for a, b in zip(lo, hi)] for lo, hi in zip(corners, his)],
                            dtype=torch.float32)
@@ -159,30 +191,36 @@ def extract_surface(field: Field, resolution: int = 256, *, block: int = DEFAULT
     half_diagonals = np.array([spacing * math.sqrt(sum((b - a) ** 2 for a, b in zip(lo, hi))) / 2
                                for lo, hi in zip(corners, his)])
     keep = np.abs(centre_values) <= lipschitz * half_diagonals
-    evaluations = len(corners)
+    kept = np.flatnonzero(keep)
     vertex_parts: list[np.ndarray] = []
     face_parts: list[np.ndarray] = []
     key_parts: list[np.ndarray] = []
-    offset = 0
-    meshed = 0
-    kept = np.flatnonzero(keep)
-    for done, index, values in _block_values(field, axis, kept, corners, his, device):
-        lo = corners[index]
-        evaluations += values.size
+    tally = {"evaluations": len(corners), "offset": 0, "meshed": 0, "done": 0}
+
+    def consume(results: list) -> None:
+        for _, samples, finite, mesh in results:
+            tally["evaluations"] += samples
+            tally["done"] += 1
+            if not finite:
+                raise HnfError("the field returned NaN or infinite values on the extraction grid; the checkpoint "
+                               "is damaged or diverged")
+            if mesh is not None:
+                positions, keys, faces = mesh
+                tally["meshed"] += 1
+                vertex_parts.append(positions)
+                key_parts.append(keys)
+                face_parts.append(faces + tally["offset"])
+                tally["offset"] += len(positions)
         if progress is not None:
-            progress(done, len(kept))
-        if not np.isfinite(values).all():
-            raise HnfError("the field returned NaN or infinite values on the extraction grid; the checkpoint is "
-                           "damaged or diverged")
-        if not (values.min() < 0 < values.max()):
-            continue
-        verts, faces, _, _ = marching_cubes(values, level=0.0)
-        meshed += 1
-        positions, keys = _grid_edge_vertices(verts, values, lo, resolution)
-        vertex_parts.append(positions)
-        key_parts.append(keys)
-        face_parts.append(faces.astype(np.int64) + offset)
-        offset += len(verts)
+            progress(tally["done"], len(kept))
+
+    groups = block_groups(kept, corners, his)
+    if run_groups is None:
+        for group in groups:
+            consume(mesh_group(field, resolution, block, group, device))
+    else:
+        run_groups(groups, consume)
+    meshed, evaluations = tally["meshed"], tally["evaluations"]
     stats = ExtractionStats(resolution=resolution, blocks=len(corners), blocks_meshed=meshed,
                             blocks_skipped=int((~keep).sum()), field_evaluations=int(evaluations))
     if not vertex_parts:

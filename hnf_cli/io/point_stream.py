@@ -111,8 +111,10 @@ class _NpySource(PointSource):
         except (OSError, ValueError, EOFError) as exc:
             raise HnfError(f"cannot read points from {path}: not a numeric .npy array file ({_reason(exc)}); "
                            "save the points as a float array of shape (N, 3) with numpy.save") from exc
-        if dtype.hasobject or dtype.names is not None:
-            raise HnfError(f"{path}: points must be numbers, found dtype {dtype}")
+        if dtype.hasobject or dtype.names is not None or not (np.issubdtype(dtype, np.number)
+                                                              or dtype == np.bool_):
+            raise HnfError(f"cannot read points from {path}: not a numeric .npy array file (dtype {dtype}); "
+                           "save the points as a float array of shape (N, 3) with numpy.save")
         _check_shape(path, tuple(shape), dim)
         if fortran:
             raise HnfError(f"{path}: a Fortran-ordered .npy cannot be streamed; save it with "

@@ -122,8 +122,13 @@ def check_mesh_options(options: MeshOptions, budget_bytes: int | None = None) ->
 def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
                     options: MeshOptions = MeshOptions(), reference: str | Path | None = None,
                     device: str = "cpu", compile_field: bool | None = None, force: bool = False,
-                    reporter: Reporter = SILENT) -> MeshReport:
+                    reporter: Reporter = SILENT, workers: int | None = None, scheduler: str | None = None
+                    ) -> MeshReport:
     """Extract a checkpoint's surface with per-vertex normals (and curvature) into a mesh file.
+
+    ``workers`` (a local Dask cluster of that many processes) or ``scheduler`` (a Dask address)
+    run the marching cubes' groups of blocks as Dask tasks (same mesh bit for bit); snapping
+    and the vertex operators stay on this process.
 
     ``output`` ends in .ply, .obj, .off or .glb (default ``CKPT-mesh.ply``); the report goes
     to ``OUTPUT.report.json``. Nothing is written when anything fails. ``compile_field``
@@ -153,6 +158,7 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
     if reference is not None:
         check_reference_mesh(Path(reference))
     report_path = output.with_suffix(".report.json")
+    _check_dask_options(workers, scheduler)
     check_output_path(output, force)
     check_output_path(report_path, force)
     torch_device = resolve_device(device)
@@ -165,10 +171,18 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
     ckpt.field = maybe_compiled(ckpt.field, compile_field)
     seconds: dict[str, float] = {}
     started = time.perf_counter()
+    engine: dict[str, Any] = {"engine": "local"}
+    run_groups = None
+    if workers is not None or scheduler is not None:
+        from hnf_cli.jobs.stream import BlockJob
+
+        job = BlockJob(str(checkpoint), ckpt.sha256, None, options.operator, str(torch_device), compile_field)
+        run_groups = _dask_groups(job, options, workers, scheduler, engine)
     with reporter.bar("marching cubes (blocks near the surface)", 1) as update:
         vertices, faces, stats = extract_surface(ckpt.field, options.resolution, block=options.block,
                                                  device=torch_device,
-                                                 progress=lambda done, total: update(done, total=total))
+                                                 progress=lambda done, total: update(done, total=total),
+                                                 run_groups=run_groups)
     seconds["extract"] = time.perf_counter() - started
     snap: dict[str, Any] = {"enabled": options.snap and options.snap_steps > 0}
     if snap["enabled"]:
@@ -195,7 +209,8 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
         "command": "mesh", "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "output": str(output),
         "vertices": int(len(vertices)), "faces": int(len(faces)), "watertight": bool(surface.is_watertight),
         "euler_characteristic": int(surface.euler_number), "resolution": options.resolution,
-        "extraction": asdict(stats), "snap": snap, "normals": options.normals, "curvature": options.curvature,
+        "extraction": {**asdict(stats), **engine}, "snap": snap, "normals": options.normals,
+        "curvature": options.curvature,
         "settings": {**options.operator.to_attrs(), "method": options.normals,
                      **({"curvature_method": options.curvature_method} if options.curvature != "none" else {})},
         "device": str(torch_device), "frame": "source (mesh) frame; sigma and h in the normalised frame",
@@ -264,3 +279,51 @@ def compare_with_reference(ckpt: Any, vertices: np.ndarray, faces: np.ndarray, n
     return {"mesh": str(reference), **surface, "normal_error": normal_metrics(normals, truth["normals"]),
             "mesh_normal_error": normal_metrics(mesh_normals, truth["normals"]),
             "distance_to_reference_mean": float(np.mean(truth["distance"]) / ckpt.scale)}
+
+
+def _check_dask_options(workers: int | None, scheduler: str | None) -> None:
+    if workers is not None and scheduler is not None:
+        raise HnfUsageError("give either --workers or --scheduler, not both")
+    if workers is not None and workers < 1:
+        raise HnfUsageError(f"--workers must be a positive number of processes, got {workers}")
+    if scheduler is not None:
+        from hnf_cli.distributed.cluster import check_scheduler_address
+
+        check_scheduler_address(scheduler)
+
+
+@dataclass
+class GroupResult:
+    """One Dask task of ``hnf mesh``: :func:`~hnf_cli.geometry.extraction.mesh_group`'s blocks."""
+
+    blocks: list
+    seconds: float
+    host: str = ""
+
+
+def mesh_group_task(job: Any, index: int, payload: tuple[int, int, list[int]]) -> GroupResult:
+    """A worker's share of the marching cubes: the group of blocks ``payload = (resolution, block,
+    block indices)`` on the job's field (loaded once per worker)."""
+    from hnf_cli.geometry.extraction import mesh_group
+    from hnf_cli.jobs.stream import _checkpoint
+
+    started = time.perf_counter()
+    resolution, block, group = payload
+    blocks = mesh_group(_checkpoint(job).field, resolution, block, group, job.device)
+    return GroupResult(blocks, time.perf_counter() - started)
+
+
+def _dask_groups(job: Any, options: MeshOptions, workers: int | None, scheduler: str | None,
+                 engine: dict[str, Any]) -> Any:
+    """A ``run_groups`` for :func:`extract_surface` that meshes the groups as Dask tasks."""
+    from hnf_cli.distributed.cluster import connect
+    from hnf_cli.distributed.tasks import map_blocks
+    from hnf_cli.jobs.stream import _checkpoint
+
+    def run(groups: list, consume: Any) -> None:
+        with connect(workers=workers, scheduler=scheduler) as client:
+            engine.update(map_blocks(client, mesh_group_task, job, [(i, i + 1) for i in range(len(groups))],
+                                     lambda a, b: (options.resolution, options.block, groups[a]),
+                                     lambda result: consume(result.blocks), prepare=_checkpoint))
+
+    return run

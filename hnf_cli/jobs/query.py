@@ -36,9 +36,11 @@ class QueryReport:
     report_path: Path | None
     """The JSON report written beside it (None with ``"-"``)."""
     points: np.ndarray
-    """Query points ``(N, m)`` in the source (mesh) frame."""
+    """Query points ``(N, m)`` in the source (mesh) frame (``(0, m)`` for a run block by block:
+    the output file holds them)."""
     values: dict[str, np.ndarray]
-    """Per-point datasets in the source frame (``normals``, ``sdf``, the curvature quantity)."""
+    """Per-point datasets in the source frame (``normals``, ``sdf``, the curvature quantity);
+    empty for a run block by block."""
     report: dict[str, Any]
     """The report: settings, timings, |grad| statistics, accuracy when a reference is known."""
 

@@ -187,6 +187,9 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
     report_path = Path(out).with_suffix(".report.json")
     with source:
         lo, hi = shard_rows(source.n, block, shard)
+        if hi == lo:
+            raise HnfUsageError(f"--shard {shard[0]}/{shard[1]} holds no queries: {source.n} points make "
+                                f"{-(-source.n // block)} blocks of {block}; use fewer shards or a smaller --chunk")
         ranges = block_ranges(lo, hi, block)
         per_point = evaluations_per_point(opts.method, k=opts.k, samples=opts.samples, dim=dim,
                                           curvature=quantity is not None)
