@@ -149,6 +149,11 @@ def test_npy_header_declaring_huge_array_is_refused(tiny, tmp_path):
         handle.write(bytes(64))
     result = run_limited(["normals", str(tiny.checkpoint), "--points", str(huge), "-o", str(tmp_path / "o.h5")],
                          tmp_path)
+    # read block by block since issue 19 (never whole): refused because the header declares more than the file holds
+    assert_refused(result, "declared shape (10000000000, 3)", "truncated")
+    # read whole (into a .ply output): refused by the memory budget before anything is allocated
+    result = run_limited(["normals", str(tiny.checkpoint), "--points", str(huge), "-o", str(tmp_path / "o.ply")],
+                         tmp_path)
     assert_refused(result, "declared shape (10000000000, 3)", "over the budget")
 
 
@@ -158,9 +163,16 @@ def test_compressed_hdf5_points_declaring_huge_array_are_refused(tiny, tmp_path)
     with h5py.File(bomb, "w") as f:
         f.create_dataset("points", shape=(10**9, 3), dtype="f8", chunks=(2**16, 3), compression="gzip")
     assert bomb.stat().st_size < 2**20
-    result = run_limited(["normals", str(tiny.checkpoint), "--points", str(bomb), "-o", str(tmp_path / "o.h5")],
+    # read whole (into a .ply output): refused by the memory budget
+    result = run_limited(["normals", str(tiny.checkpoint), "--points", str(bomb), "-o", str(tmp_path / "o.ply")],
                          tmp_path)
     assert_refused(result, "over the budget")
+    # read block by block (since issue 19 memory does not limit it): refused when its output cannot fit on disk
+    with h5py.File(tmp_path / "bomb12.h5", "w") as f:
+        f.create_dataset("points", shape=(10**12, 3), dtype="f8", chunks=(2**16, 3), compression="gzip")
+    result = run_limited(["normals", str(tiny.checkpoint), "--points", str(tmp_path / "bomb12.h5"), "-o",
+                          str(tmp_path / "o.h5")], tmp_path)
+    assert_refused(result, "disk space", "--shard")
 
 
 def test_compressed_resume_state_is_refused(tmp_path):

@@ -28,8 +28,8 @@ PointsOpt = Annotated[Optional[str], typer.Option("--points", "-p", help="Query 
                                                   "PLY/OBJ vertices, NPY, HDF5, CSV/XYZ text, or - for stdin.")]
 QueryPointsOpt = Annotated[Optional[str], typer.Option(
     "--points", "-p", help="Query points in the mesh's frame: HDF5 (.h5), Zarr store (.zarr) or .npy, read block by "
-    "block (into a .h5/.zarr/.npy output, memory does not grow with N); PLY/OBJ vertices, CSV/XYZ text or - (stdin) "
-    "are read whole.")]
+    "block when the file holds more than one block (--chunk, default 65536) and the output is .h5/.zarr/.npy: memory "
+    "does not grow with N; PLY/OBJ vertices, CSV/XYZ text or - (stdin) are read whole.")]
 ShardOpt = Annotated[Optional[str], typer.Option("--shard", help="Only the I-th of N contiguous slices of the query "
                                                  "points, e.g. 2/8 (join the outputs with `hnf merge`).")]
 WorkersOpt = Annotated[Optional[int], typer.Option("--workers", help="Run blocks of queries on a local Dask cluster "

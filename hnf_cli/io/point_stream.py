@@ -122,8 +122,8 @@ class _NpySource(PointSource):
         self.path, self.dtype = path, dtype
         need = self.offset + math.prod(shape) * dtype.itemsize
         if path.stat().st_size < need:
-            raise HnfError(f"{path} is truncated: its header declares shape {tuple(shape)} ({need} bytes), "
-                           f"the file has {path.stat().st_size}")
+            raise HnfError(f"{path} is truncated: its header's declared shape {tuple(shape)} needs {need} bytes, the "
+                           f"file has {path.stat().st_size}")
         super().__init__(shape[0], dim, f"file {path}", True, str(path))
 
     def _rows(self, start: int, stop: int) -> np.ndarray:
@@ -185,6 +185,35 @@ def open_points(path: str | Path, *, dim: int = 3) -> PointSource:
     if suffix in NPY_EXTENSIONS:
         return _NpySource(path, dim)
     return _Hdf5Source(path, dim)
+
+
+def declared_rows(path: str | Path) -> int | None:
+    """Rows a streamed points file declares, from its header alone (None: not a streamed
+    file, or unreadable: the readers then report what is wrong)."""
+    if not is_streamed(path):
+        return None
+    try:
+        with open_points(path, dim=_declared_dim(Path(path))) as src:
+            return src.n
+    except Exception:  # noqa: BLE001 - any problem is reported by the reader proper
+        return None
+
+
+def _declared_dim(path: Path) -> int:
+    suffix = path.suffix.lower()
+    if suffix in NPY_EXTENSIONS:
+        with open(path, "rb") as handle:
+            version = np.lib.format.read_magic(handle)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape = read(handle)[0]
+    elif suffix in ZARR_EXTENSIONS:
+        shape = tuple(_zarr_points(path).shape)
+    else:
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            shape = _hdf5_points(f, path).shape
+    return int(shape[1]) if len(shape) == 2 else -1
 
 
 def read_zarr(path: str | Path, *, dim: int = 3) -> np.ndarray:

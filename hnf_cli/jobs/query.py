@@ -102,7 +102,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     if mesh is not None:
         check_reference_mesh(mesh)
     out = output if output is not None else f"{checkpoint.stem}-{kind}.h5"
-    if _streamed(out, points, mesh, scale_out, force):  # block by block (issue 19)
+    if _streamed(out, points, mesh, scale_out, force, opts):  # block by block (issue 19)
         from hnf_cli.jobs.stream import parse_shard, stream_query
 
         shard, workers, scheduler = scale_out
@@ -160,7 +160,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     return QueryReport(output=out, report_path=report_path, points=source_points, values=datasets, report=report)
 
 
-def _streamed(out: str, points: str | None, mesh: Path | None, scale_out: tuple, force: bool) -> bool:
+def _streamed(out: str, points: str | None, mesh: Path | None, scale_out: tuple, force: bool, opts: Any) -> bool:
     """Whether the query runs block by block; checks its outputs first (see :mod:`hnf_cli.jobs.stream`)."""
     from hnf_cli.io.atomic import check_output_path
     from hnf_cli.jobs.stream import check_stream_request, parse_shard, wants_stream
@@ -168,7 +168,10 @@ def _streamed(out: str, points: str | None, mesh: Path | None, scale_out: tuple,
     shard, workers, scheduler = scale_out
     parse_shard(shard)
     check_stream_request(out, mesh, shard, workers, scheduler)
-    if not wants_stream(points, out, mesh, shard, workers, scheduler):
+    from hnf_cli.jobs.stream import STREAM_BLOCK
+
+    chunk = getattr(opts, "chunk", None)
+    if not wants_stream(points, out, mesh, shard, workers, scheduler, chunk or STREAM_BLOCK):
         return False
     if Path(out).suffix.lower() == ".zarr" and Path(out).is_dir():  # an existing Zarr store
         if not force:

@@ -190,6 +190,7 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
         if hi == lo:
             raise HnfUsageError(f"--shard {shard[0]}/{shard[1]} holds no queries: {source.n} points make "
                                 f"{-(-source.n // block)} blocks of {block}; use fewer shards or a smaller --chunk")
+        check_output_space(out, hi - lo, dim, quantity)
         ranges = block_ranges(lo, hi, block)
         per_point = evaluations_per_point(opts.method, k=opts.k, samples=opts.samples, dim=dim,
                                           curvature=quantity is not None)
@@ -272,13 +273,33 @@ def check_stream_request(out: str, mesh: Path | None, shard: tuple[int, int] | N
         raise HnfUsageError(f"--mesh needs every point at once; it cannot be combined with {' and '.join(asked)}")
 
 
-def wants_stream(points: str | None, out: str, mesh: Path | None, shard: Any, workers: Any, scheduler: Any) -> bool:
+def wants_stream(points: str | None, out: str, mesh: Path | None, shard: Any, workers: Any, scheduler: Any,
+                 block: int = STREAM_BLOCK) -> bool:
     """Whether a query runs block by block: ``--shard``/``--workers``/``--scheduler``, or a
-    streamed points file (HDF5, Zarr, ``.npy``) into a streamed output, without ``--mesh``."""
-    from hnf_cli.io.point_stream import is_streamed
+    streamed points file (HDF5, Zarr, ``.npy``) of more than one block into a streamed output,
+    without ``--mesh``. A file of one block keeps the in-memory run and its full report
+    (median, analytic accuracy); the numbers are the same either way."""
+    from hnf_cli.io.point_stream import declared_rows
     from hnf_cli.io.stream_outputs import STREAM_OUTPUT_EXTENSIONS
 
     if shard is not None or workers is not None or scheduler is not None:
         return True
-    return (mesh is None and is_streamed(points) and out != "-"
-            and Path(out).suffix.lower() in STREAM_OUTPUT_EXTENSIONS)
+    if mesh is not None or out == "-" or Path(out).suffix.lower() not in STREAM_OUTPUT_EXTENSIONS:
+        return False
+    rows = declared_rows(points) if points is not None else None
+    return rows is not None and rows > block
+
+
+def check_output_space(out: str, rows: int, dim: int, quantity: str | None) -> None:
+    """Refuse, before any work, an output that cannot fit in its folder's free disk space
+    (float64 columns: points, normals, sdf and the quantity, before compression)."""
+    import shutil
+
+    columns = 2 * dim + 1 + ({"hessian": dim * dim, "principal": dim - 1}.get(quantity, 1) if quantity else 0)
+    need = 8 * rows * columns
+    folder = Path(out).resolve().parent
+    free = shutil.disk_usage(folder).free
+    if need > free:
+        raise HnfError(f"the output of {rows} queries would need {need / 2**30:.1f} GiB of disk space, over the "
+                       f"{free / 2**30:.1f} GiB free in {folder}; split it with --shard I/N over several disks, or "
+                       "free space")
