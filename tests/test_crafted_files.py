@@ -149,12 +149,11 @@ def test_npy_header_declaring_huge_array_is_refused(tiny, tmp_path):
         handle.write(bytes(64))
     result = run_limited(["normals", str(tiny.checkpoint), "--points", str(huge), "-o", str(tmp_path / "o.h5")],
                          tmp_path)
-    # read block by block since issue 19 (never whole): refused because the header declares more than the file holds
-    assert_refused(result, "declared shape (10000000000, 3)", "truncated")
-    # read whole (into a .ply output): refused by the memory budget before anything is allocated
-    result = run_limited(["normals", str(tiny.checkpoint), "--points", str(huge), "-o", str(tmp_path / "o.ply")],
-                         tmp_path)
     assert_refused(result, "declared shape (10000000000, 3)", "over the budget")
+    # forced block by block (--shard 1/1, since issue 19): it declares more than the file holds
+    result = run_limited(["normals", str(tiny.checkpoint), "--points", str(huge), "-o", str(tmp_path / "o.h5"),
+                          "--shard", "1/1"], tmp_path)
+    assert_refused(result, "declared shape (10000000000, 3)", "truncated")
 
 
 def test_compressed_hdf5_points_declaring_huge_array_are_refused(tiny, tmp_path):

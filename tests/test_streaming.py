@@ -175,7 +175,8 @@ def test_bad_streamed_inputs_leave_nothing_behind(setup, capsys):
     np.save(folder / "short.npy", pts)
     raw = (folder / "short.npy").read_bytes()
     (folder / "short.npy").write_bytes(raw[:-100])
-    code, _, err = run_cli(["normals", tf.checkpoint, "-p", folder / "short.npy", "-o", folder / "s.h5", *OPTS], capsys)
+    code, _, err = run_cli(["normals", tf.checkpoint, "-p", folder / "short.npy", "-o", folder / "s.h5", *OPTS,
+                            "--shard", "1/1"], capsys)  # a file that cannot be streamed is read whole otherwise
     assert_one_line_error(code, err, 1, "truncated")
     import zarr
 
