@@ -51,9 +51,10 @@ SHARD_ATTRS: tuple[str, ...] = ("shard", "first_index", "total_points")
 
 CHUNK_BYTES = 2**18
 """Target size of one stored chunk (HDF5 / Zarr), in bytes."""
-HDF5_CACHE_BYTES = 2**24
-"""HDF5 chunk cache of a streamed file: partly written chunks stay in it (with h5py's 1 MiB
-default each small block rewrote, i.e. decompressed and recompressed, a whole chunk)."""
+HDF5_CACHE_BYTES = 2**22
+"""HDF5 chunk cache of a streamed file, per dataset (it fills up to this size over a long run):
+partly written chunks stay in it (with h5py's 1 MiB default each small block rewrote, i.e.
+decompressed and recompressed, a whole chunk)."""
 
 
 def _chunk_rows(tail: tuple[int, ...]) -> int:
