@@ -87,29 +87,31 @@ def field_values(field: torch.nn.Module, points: torch.Tensor, chunk: int = 2**1
 
 
 def _fit_with_uncertainty(field: torch.nn.Module, points: torch.Tensor, opts: OperatorOptions, degree: int,
-                          sigma: torch.Tensor | None, progress: Progress | None) -> Any:
+                          sigma: torch.Tensor | None, progress: Progress | None, first_index: int = 0) -> Any:
     from hnf_cli.operators.polyfit_stats import polyfit_with_uncertainty
 
     return polyfit_with_uncertainty(field, points, sigma=opts.sigma if sigma is None else sigma, k=opts.k,
                                     sampler=opts.sampler, seed=opts.seed, degree=degree, chunk=opts.chunk,
-                                    max_memory_mb=opts.max_memory_mb, progress=progress)
+                                    max_memory_mb=opts.max_memory_mb, progress=progress, first_index=first_index)
 
 
 def compute_normals(field: torch.nn.Module, points: torch.Tensor, opts: OperatorOptions,
-                    progress: Progress | None = None, sigma: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                    progress: Progress | None = None, sigma: torch.Tensor | None = None,
+                    first_index: int = 0) -> dict[str, torch.Tensor]:
     """Gradient (N, m), unit normals and field values at ``points`` (normalised frame).
 
     With the polynomial fit also ``normal_uncertainty_deg`` (N,) from the fit's residuals
     (:mod:`hnf_cli.operators.polyfit_stats`); ``sigma`` (N,) gives each point its own sigma.
+    ``first_index``: global index of ``points[0]`` when they are a block of a larger set.
     """
     check_options(opts)
     extra: dict[str, torch.Tensor] = {}
     if opts.method == "polyfit":
-        fit = _fit_with_uncertainty(field, points, opts, opts.degree, sigma, progress)
+        fit = _fit_with_uncertainty(field, points, opts, opts.degree, sigma, progress, first_index)
         grad = fit.gradient
         extra["normal_uncertainty_deg"] = fit.normal_uncertainty_deg
     else:
-        grad = gradient(field, points, **opts.gradient_options(), progress=progress)
+        grad = gradient(field, points, **opts.gradient_options(), progress=progress, first_index=first_index)
     if sigma is not None:
         extra["sigma"] = sigma
     return {"gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),
@@ -117,25 +119,28 @@ def compute_normals(field: torch.nn.Module, points: torch.Tensor, opts: Operator
 
 
 def compute_curvature(field: torch.nn.Module, points: torch.Tensor, quantity: str, opts: OperatorOptions,
-                      progress: Progress | None = None, sigma: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                      progress: Progress | None = None, sigma: torch.Tensor | None = None,
+                    first_index: int = 0) -> dict[str, torch.Tensor]:
     """A curvature quantity, the gradient of the same fit, normals and field values.
 
     With the polynomial fit also ``normal_uncertainty_deg`` and (3-D) ``mean_curvature_uncertainty``
-    (N,); ``sigma`` (N,) gives each point its own sigma.
+    (N,); ``sigma`` (N,) gives each point its own sigma; ``first_index`` as for
+    :func:`compute_normals`.
     """
     from hnf_cli.operators.dispatch import curvature_quantity
 
     check_options(opts, quantity=quantity)
     extra: dict[str, torch.Tensor] = {}
     if opts.method == "polyfit":
-        fit = _fit_with_uncertainty(field, points, opts, 2, sigma, progress)
+        fit = _fit_with_uncertainty(field, points, opts, 2, sigma, progress, first_index)
         grad = fit.gradient
         values = curvature_quantity(quantity, grad, fit.hessian)
         extra["normal_uncertainty_deg"] = fit.normal_uncertainty_deg
         if fit.mean_curvature_uncertainty is not None:
             extra["mean_curvature_uncertainty"] = fit.mean_curvature_uncertainty
     else:
-        values, grad = curvature(field, points, quantity, **opts.curvature_options(), progress=progress)
+        values, grad = curvature(field, points, quantity, **opts.curvature_options(), progress=progress,
+                                 first_index=first_index)
     if sigma is not None:
         extra["sigma"] = sigma
     return {quantity: values, "gradient": grad, "normals": torch.nn.functional.normalize(grad, dim=-1),

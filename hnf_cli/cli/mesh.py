@@ -24,8 +24,10 @@ from hnf_cli.cli.options import (
     MemOpt,
     QuietOpt,
     SamplerOpt,
+    SchedulerOpt,
     SeedOpt,
     SigmaOpt,
+    WorkersOpt,
     import_source,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
@@ -65,6 +67,8 @@ def mesh(
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Extract the field's surface (block-wise marching cubes) with operator normals per vertex.
 
@@ -79,5 +83,6 @@ def mesh(
                           operator=operator)
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = mesh_checkpoint(checkpoint, output, options=options, reference=reference, device=device,
-                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
+                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source,
+                             workers=workers, scheduler=scheduler)
     emit_report(result.report, as_json=as_json, title="hnf mesh")

@@ -25,11 +25,14 @@ from hnf_cli.cli.options import (
     MeshOpt,
     MethodOpt,
     NOpt,
-    PointsOpt,
+    QueryPointsOpt,
     QuietOpt,
     SamplerOpt,
+    SchedulerOpt,
     SeedOpt,
+    ShardOpt,
     SigmaChoiceOpt,
+    WorkersOpt,
     import_source,
     sigma_settings,
 )
@@ -51,7 +54,7 @@ def normals(
                                         "paper, 2 quadratic).")] = 1,
     samples: Annotated[int, typer.Option("--samples", help="Random directions averaged by sfd (256 gives "
                                          "SFD_256).")] = 1,
-    points: PointsOpt = None,
+    points: QueryPointsOpt = None,
     n: NOpt = 4096,
     mesh: MeshOpt = None,
     chunk: ChunkOpt = None,
@@ -66,6 +69,9 @@ def normals(
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
+    shard: ShardOpt = None,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Surface normals of a field by the polynomial fit or a baseline operator.
 
@@ -78,7 +84,8 @@ def normals(
                               samples=samples, seed=seed, chunk=chunk, max_memory_mb=max_memory)
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = query_normals(checkpoint, output, options=options, points=points, n=n, mesh=mesh, device=device,
-                           compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
+                           compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source,
+                           shard=shard, workers=workers, scheduler=scheduler)
     _print_report(result, "normals", as_json)
 
 
@@ -96,7 +103,7 @@ def curvature(
     h: Annotated[float, typer.Option("--h", help="Finite-difference step (fd), normalised frame.")] = 2 / 64,
     k: KOpt = 256,
     sampler: SamplerOpt = "iid",
-    points: PointsOpt = None,
+    points: QueryPointsOpt = None,
     n: NOpt = 4096,
     mesh: MeshOpt = None,
     chunk: ChunkOpt = None,
@@ -112,6 +119,9 @@ def curvature(
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
+    shard: ShardOpt = None,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
 ) -> None:
     """Curvature (mean, Gaussian, principal), Laplacian or Hessian of a field.
 
@@ -126,7 +136,8 @@ def curvature(
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = query_curvature(checkpoint, output, quantity=quantity, options=options, points=points, n=n, mesh=mesh,
                              device=device, compile_field=compile_field, force=force, colormap=not no_color,
-                             reporter=ConsoleReporter(quiet), source=source)
+                             reporter=ConsoleReporter(quiet), source=source, shard=shard, workers=workers,
+                             scheduler=scheduler)
     _print_report(result, "curvature", as_json)
 
 

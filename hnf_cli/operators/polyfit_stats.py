@@ -111,6 +111,7 @@ def polyfit_with_uncertainty(
     chunk: int | None = None,
     max_memory_mb: float | None = None,
     progress: Progress | None = None,
+    first_index: int = 0,
 ) -> FitStats:
     """Local polynomial fit of a scalar field with per-point sigma and uncertainty.
 
@@ -125,6 +126,9 @@ def polyfit_with_uncertainty(
     k, sampler, seed, degree, chunk, max_memory_mb, progress
         As in :func:`~hnf_cli.operators.polyfit.polyfit_gradient` (degree 2 also gives
         the Hessian and the mean curvature's uncertainty).
+    first_index
+        Global index of ``points[0]`` when they are a block of a larger query set (a shard,
+        a streamed block, a Dask task): the samples drawn are the whole run's.
 
     Returns
     -------
@@ -146,7 +150,7 @@ def polyfit_with_uncertainty(
         raise HnfUsageError(f"degree must be 1 (linear) or 2 (quadratic), got {degree!r}")
     check_fit_k(k, degree, m)
     sig = _sigma_column(sigma, points)
-    smp = make_sampler(sampler, int(k), m, seed=seed, device=points.device)
+    smp = make_sampler(sampler, int(k), m, seed=seed, device=points.device, first_index=first_index)
     op = shared_operator(smp.stencil, degree) if smp.name == "shared" else None
     p = n_coefficients(m, degree)
     with_curvature = degree == 2 and m == 3
