@@ -207,3 +207,13 @@ def test_merge_refuses_incomplete_or_foreign_shards(setup, capsys):
     assert_one_line_error(code, err, 2, "exists")
     assert not any((folder / n).exists() for n in ("gap.h5", "dup.h5", "mix.h5", "ns.h5"))
     assert temp_files(folder) == []
+
+
+def test_block_runs_pin_the_mmap_threshold_on_glibc():
+    import platform
+
+    from hnf_cli.io.limits import pin_mmap_threshold
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt is glibc's; elsewhere pin_mmap_threshold changes nothing")
+    assert pin_mmap_threshold() is True

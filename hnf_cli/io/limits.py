@@ -38,6 +38,32 @@ MAX_PICKLE_BYTES = 64 * 2**20
 BUDGET_ENV = "HNF_MAX_MEMORY_MB"
 
 
+MMAP_THRESHOLD_BYTES = 2**20
+"""Allocations at least this large are served by mmap in a block-by-block run (see
+:func:`pin_mmap_threshold`)."""
+
+
+def pin_mmap_threshold(nbytes: int = MMAP_THRESHOLD_BYTES) -> bool:
+    """Fix glibc's mmap threshold so that a long block-by-block run's RSS stays flat.
+
+    glibc raises its mmap threshold each time a large mmapped block is freed (up to 32 MiB),
+    after which torch's per-block buffers of a few MiB come from the heap, which fragments
+    and is not given back: a streamed ``hnf normals`` of 2^22 queries on the bunny field
+    grew from 430 MB to 1.34 GB, and stayed at 340-370 MB with the threshold fixed at 1 MiB
+    (``MALLOC_MMAP_THRESHOLD_=1048576``; measured 2026-12-17). Returns False (and changes
+    nothing) where the C library is not glibc.
+    """
+    import ctypes
+    import ctypes.util
+
+    m_mmap_threshold = -3  # glibc's malloc.h
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(m_mmap_threshold, int(nbytes)))
+    except (OSError, AttributeError):
+        return False
+
+
 def physical_memory_bytes() -> int | None:
     """Total RAM of this machine, or None where the OS does not say."""
     try:

@@ -124,7 +124,10 @@ def _checkpoint(job: BlockJob) -> Any:
         import torch
 
         from hnf_cli.interop.sources import load_source
+        from hnf_cli.io.limits import pin_mmap_threshold
         from hnf_cli.jobs.common import maybe_compiled
+
+        pin_mmap_threshold()  # a worker's RSS stays flat over many blocks
 
         ckpt = load_source(job.checkpoint, torch.device(job.device), options=job.source,
                            max_memory_mb=job.options.max_memory_mb)
@@ -179,12 +182,14 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
 
     from hnf_cli import __version__
     from hnf_cli.interop.sources import load_source
+    from hnf_cli.io.limits import pin_mmap_threshold
     from hnf_cli.io.point_stream import ArraySource, open_points
     from hnf_cli.io.stream_outputs import stream_output
     from hnf_cli.jobs.common import choose_sigma, compile_wanted, evaluations_per_point, resolve_device
     from hnf_cli.jobs.query import QueryReport
     from hnf_cli.query import query_points
 
+    pin_mmap_threshold()  # peak RSS independent of the number of blocks
     if opts.sigma_mode == "adaptive":
         raise HnfUsageError("--sigma adaptive does not run block by block (streamed files, --shard, --workers, "
                             "--scheduler); give a number or auto")
