@@ -79,7 +79,6 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
            mesh: Path | None = None, compile_field: bool | None = None, source: Any = None,
            scale_out: tuple[str | None, int | None, str | None] = (None, None, None)) -> QueryReport:
     """Shared body of `normals` and `curvature`: points, operator, frames, files, report."""
-    from hnf_cli import __version__
     from hnf_cli.interop.sources import load_source
     from hnf_cli.io.atomic import check_output_path
     from hnf_cli.io.outputs import write_json_report, write_output
@@ -165,21 +164,30 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         report["value_stats"] = {"mean": float(finite.mean()) if len(finite) else float("nan"),
                                  "median": float(np.median(finite)) if len(finite) else float("nan"),
                                  "non_finite": int(len(value) - len(finite))}
-    attrs = {"command": kind, **opts.to_attrs(), "checkpoint_sha256": ckpt.sha256, "hnf_version": __version__,
-             "frame": "source (mesh) frame; sigma and h in the normalised frame", "points_from": origin,
-             **({"quantity": quantity} if quantity else {})}
-    if choice is not None:
-        import json
-
-        # the file is a function of the inputs: no timing (that is in the report)
-        stable = {k: v for k, v in choice.report().items() if k != "seconds"}
-        attrs["sigma_selection"] = json.dumps(stable)
+    attrs = output_attrs(kind, opts, ckpt.sha256, origin, quantity, choice)
     write_output(out, points=source_points, values=datasets, attrs=attrs, force=force,
                  color_by="auto" if colormap else None)
     if report_path is not None:
         write_json_report(report_path, report, force=force)
         report["report"] = str(report_path)
     return QueryReport(output=out, report_path=report_path, points=source_points, values=datasets, report=report)
+
+
+def output_attrs(kind: str, opts: Any, sha256: str, origin: str, quantity: str | None, choice: Any,
+                 extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The attributes of a normals / curvature output file (in-memory and streamed runs alike);
+    ``extra`` (a shard's rows) goes before the sigma choice."""
+    import json
+
+    from hnf_cli import __version__
+
+    attrs = {"command": kind, **opts.to_attrs(), "checkpoint_sha256": sha256, "hnf_version": __version__,
+             "frame": "source (mesh) frame; sigma and h in the normalised frame", "points_from": origin,
+             **({"quantity": quantity} if quantity else {}), **(extra or {})}
+    if choice is not None:
+        # the file is a function of the inputs: no timing (that is in the report)
+        attrs["sigma_selection"] = json.dumps({k: v for k, v in choice.report().items() if k != "seconds"})
+    return attrs
 
 
 def _streamed(out: str, points: str | None, mesh: Path | None, scale_out: tuple, force: bool, opts: Any) -> bool:

@@ -178,15 +178,13 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
     """The streamed body of :func:`~hnf_cli.jobs.query.query_normals` / ``query_curvature``
     (``field_source``: the SourceOptions of an imported field). ``--sigma auto`` is chosen once,
     here, and every block uses that sigma; ``--sigma adaptive`` does not stream."""
-    import json
 
-    from hnf_cli import __version__
     from hnf_cli.interop.sources import load_source
     from hnf_cli.io.limits import pin_mmap_threshold
     from hnf_cli.io.point_stream import ArraySource, open_points
     from hnf_cli.io.stream_outputs import stream_output
     from hnf_cli.jobs.common import choose_sigma, compile_wanted, evaluations_per_point, resolve_device
-    from hnf_cli.jobs.query import QueryReport
+    from hnf_cli.jobs.query import QueryReport, output_attrs
     from hnf_cli.query import query_points
 
     pin_mmap_threshold()  # peak RSS independent of the number of blocks
@@ -218,13 +216,8 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
                        keep_uncertainty=Path(out).suffix.lower() in (".h5", ".hdf5", ".zarr"))
         if workers is None and scheduler is None:
             _CHECKPOINTS[(job.checkpoint, job.sha256, job.device, job.compiled)] = _compiled(ckpt, job)
-        attrs = {"command": kind, **opts.to_attrs(), "checkpoint_sha256": ckpt.sha256, "hnf_version": __version__,
-                 "frame": "source (mesh) frame; sigma and h in the normalised frame", "points_from": source.origin,
-                 **({"quantity": quantity} if quantity else {})}
-        if shard is not None:
-            attrs.update(shard=f"{shard[0]}/{shard[1]}", first_index=lo, total_points=source.n)
-        if choice is not None:  # as the in-memory run records it (no timing: the file is a function of the inputs)
-            attrs["sigma_selection"] = json.dumps({k: v for k, v in choice.report().items() if k != "seconds"})
+        rows = {"shard": f"{shard[0]}/{shard[1]}", "first_index": lo, "total_points": source.n} if shard else None
+        attrs = output_attrs(kind, opts, ckpt.sha256, source.origin, quantity, choice, rows)
         grad, value = RunningStats(), RunningStats()
         started = time.perf_counter()
         engine: dict[str, Any] = {"engine": "local"}
