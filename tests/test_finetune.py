@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -112,6 +113,20 @@ def test_gradient_matching_terms_on_known_inputs():
     torch.testing.assert_close(linear.weight.grad, torch.tensor([[1.0, 0.0, -0.5]]))
 
 
+def test_gradient_matching_value_weights():
+    """Per-point weights scale each point's value residual: mean(w * |F - M|^2)."""
+    linear = nn.Linear(3, 1)
+    with torch.no_grad():
+        linear.weight.copy_(torch.tensor([[1.0, 2.0, 3.0]]))
+        linear.bias.fill_(0.5)
+    points = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    values = torch.tensor([0.5, 0.5])  # errors 0 and 1
+    grads = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]])
+    _, value_term, _ = gradient_matching_loss(linear, points, values, grads, lam=0.25,
+                                              value_weights=torch.tensor([5.0, 3.0]))
+    assert float(value_term.detach()) == pytest.approx(1.5)
+
+
 # ------------------------------------------------------------------------- fine-tuning
 
 
@@ -156,6 +171,18 @@ def test_fresh_consistency_term_runs_and_still_improves(sphere_m, exact_referenc
     _assert_same_state(before, _state(sphere_m))
     assert fresh.error < fresh.pre_error
     assert fresh.members[0].final_loss != plain.members[0].final_loss
+
+
+def test_surface_weight_holds_the_zero_level_set(sphere_m, exact_reference):
+    """A heavier value term at the pool's level-set points keeps F's zero level set nearer
+    M's (mean |F| on the true sphere) than the plain loss at the same, large lambda."""
+    base = FinetuneConfig(sigmas=(3e-2,), steps=40, **{**FAST, "lam": 1.0})
+    plain = finetune(sphere_m, base, reference=exact_reference)
+    held = finetune(sphere_m, replace(base, surface_weight=50.0), reference=exact_reference)
+    with torch.no_grad():
+        drift_plain = float(plain.field(exact_reference.points).abs().mean())
+        drift_held = float(held.field(exact_reference.points).abs().mean())
+    assert drift_held < drift_plain
 
 
 def test_ensemble_keeps_the_sensible_sigma(sphere_m, exact_reference):
@@ -231,6 +258,7 @@ def test_finetune_pool_mix_and_targets(sphere_m):
     dict(batch=0), dict(pool_size=-3), dict(k=4), dict(sampler="halton"), dict(holdout=0),
     dict(judge_sigma=0.0), dict(eval_every=0), dict(steps=2.5), dict(lr_final=0.0), dict(lr_final=float("nan")),
     dict(sigmas=(2.0,)), dict(fresh_consistency=-0.1), dict(fresh_consistency=float("inf")),
+    dict(surface_weight=-1.0), dict(surface_weight=float("nan")),
 ])
 def test_bad_finetune_config(overrides):
     with pytest.raises(HnfUsageError):

@@ -134,6 +134,10 @@ class FinetuneConfig:
     the batch's pool points plus N(0, std^2) noise, with |F - M|^2 on them (M's values
     by a plain forward pass). 0: off (the paper's loss). Hash collisions make a change
     at the pool points move the field elsewhere; fresh points anchor the surface there."""
+    surface_weight: float = 0.0
+    """Extra weight of the value term at the pool's points on M's zero level set: there
+    the term is ``(1 + surface_weight) |F|^2``, which holds F's zero level set on M's
+    (0: the paper's loss; a pool passed in by the caller has no such points)."""
 
     @property
     def parameter(self) -> str:
@@ -164,6 +168,9 @@ class FinetuneConfig:
             _positive_int(getattr(self, name), name)
         if self.eval_every is not None:
             _positive_int(self.eval_every, "eval_every")
+        if not (isinstance(self.surface_weight, (int, float)) and math.isfinite(self.surface_weight)
+                and self.surface_weight >= 0):
+            raise HnfUsageError(f"--surface-weight must be a number >= 0, got {self.surface_weight!r}")
         if not (math.isfinite(self.fresh_consistency) and 0 <= self.fresh_consistency <= 1):
             raise HnfUsageError(f"--fresh-consistency must be in [0, 1], got {self.fresh_consistency!r}")
         if self.lr_final is not None and not (isinstance(self.lr_final, (int, float))
@@ -376,7 +383,8 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
                   device: torch.device, progress: ProgressFn | None, status: StatusFn | None,
                   resume: dict[str, Any] | None = None,
                   save: Callable[[dict[str, Any]], None] | None = None, save_every: int = 0,
-                  evaluator: torch.nn.Module | None = None, compile_steps: bool = False
+                  evaluator: torch.nn.Module | None = None, compile_steps: bool = False,
+                  value_weights: torch.Tensor | None = None
                   ) -> tuple[MemberSummary, torch.nn.Module | None]:
     evaluator = frozen if evaluator is None else evaluator  # M's gradient-free evaluations
     clock = time.perf_counter()
@@ -419,7 +427,8 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         tick = time.perf_counter()
         idx = torch.randint(len(pool), (config.batch,), generator=generator, device=device)
         batch = pool[idx]
-        total, v_term, g_term = gradient_matching_loss(trained, batch, values[idx], grads[idx], config.lam)
+        total, v_term, g_term = gradient_matching_loss(trained, batch, values[idx], grads[idx], config.lam,
+                                                       None if value_weights is None else value_weights[idx])
         if config.fresh_consistency > 0:
             noise = torch.randn(batch.shape, generator=generator, device=device)
             fresh = (batch + config.fresh_consistency * noise).clamp(-1, 1)
@@ -529,10 +538,14 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         from hnf_cli.fields.compiled import compile_field as wrap
 
         evaluator = wrap(frozen)
+    value_weights = None
     if pool is None:
         if status is not None:
             status(f"sampling {config.pool_size} points on the field's surface")
         pool = finetune_pool(evaluator, config.pool_size, config.seed, device)
+        if config.surface_weight > 0:
+            value_weights = torch.ones(len(pool), device=device)
+            value_weights[:mix_counts(len(pool))[0]] += config.surface_weight
     else:
         pool = torch.as_tensor(pool, dtype=torch.float32, device=device)
         if pool.ndim != 2 or pool.shape[1] != _field_dim(frozen) or len(pool) == 0:
@@ -575,7 +588,8 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         summary, model = _train_member(frozen, index, value, pool, selection, curve_start, config, device,
                                        progress, status, resume=resume,
                                        save=saver if state_path is not None else None, save_every=save_every,
-                                       evaluator=evaluator, compile_steps=compile_field)
+                                       evaluator=evaluator, compile_steps=compile_field,
+                                       value_weights=value_weights)
         members.append(summary)
         if model is not None and (best_index < 0 or summary.error < members[best_index].error):
             best_index, best_field = index, model

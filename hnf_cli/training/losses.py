@@ -114,7 +114,7 @@ def sdf_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def gradient_matching_loss(field: Field, points: torch.Tensor, target_values: torch.Tensor,
-                           target_gradients: torch.Tensor, lam: float
+                           target_gradients: torch.Tensor, lam: float, value_weights: torch.Tensor | None = None
                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The fine-tuning loss of the paper (eq. 3), averaged over a batch.
 
@@ -133,6 +133,9 @@ def gradient_matching_loss(field: Field, points: torch.Tensor, target_values: to
         or finite differences; detached).
     lam
         Weight of the gradient term.
+    value_weights
+        Optional ``(N,)`` per-point weights of the value term (mean of
+        ``w * |F - M|^2``); None: all 1, the paper's loss.
 
     Returns
     -------
@@ -146,7 +149,8 @@ def gradient_matching_loss(field: Field, points: torch.Tensor, target_values: to
     if target_gradients.shape != grad.shape:
         raise HnfUsageError(f"target gradients must have shape {tuple(grad.shape)}, "
                             f"got {tuple(target_gradients.shape)}")
-    value_term = torch.mean((values - target_values.reshape(values.shape).to(values.dtype)) ** 2)
+    residual = (values - target_values.reshape(values.shape).to(values.dtype)) ** 2
+    value_term = torch.mean(residual if value_weights is None else residual * value_weights.reshape(values.shape))
     gradient_term = torch.mean((grad - target_gradients.to(grad.dtype)).pow(2).sum(-1))
     return value_term + lam * gradient_term, value_term, gradient_term
 
