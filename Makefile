@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 RUNS   ?= runs
 MESHES ?= ../shared/meshes
 
-.PHONY: help setup demo test lint docs bench bench-fields bench-operators render mesh table1 table2 image-gradients collisions advection advection-checks clean
+.PHONY: help setup demo test lint docs bench bench-fields bench-operators render mesh table1 table2 table2-arch image-gradients collisions advection advection-checks clean
 
 # `make` alone lists the targets (below) instead of installing anything
 .DEFAULT_GOAL := help
@@ -262,26 +262,34 @@ $(T1)/%.eval.json: $(T1)/%.ckpt
 	  --curvature-h $$ch $(EVAL_OPTS) -o $@.tmp.json --force --quiet > /dev/null; \
 	mv $@.tmp.json $@; mv $@.tmp.md $(T1)/$*.eval.md
 
-## table2: the paper's Table 2 (effect of fine-tuning) on TABLE2_SHAPES: per shape the
-## pre-trained field, two baselines trained from scratch (eikonal, FD-eikonal, weight
-## 1e-3), FD and polynomial-fit fine-tuning of the pre-trained field; each model's AD
+## table2: the paper's Table 2 (effect of fine-tuning) on TABLE2_SHAPES for each of TABLE2_ARCHS:
+## per shape the pre-trained field, two baselines trained from scratch (eikonal, FD-eikonal,
+## weight 1e-3), FD and polynomial-fit fine-tuning of the pre-trained field; each model's AD
 ## normals and marching-cubes surface by hnf evaluate, plus an accuracy-vs-time plot
-##   make table2                      light settings (one member per fine-tuning)
+##   make table2                      all meshes, ngp and dense, light settings (hnf finetune's defaults)
+##   make table2 TABLE2_ARCHS=dense T2_VARIANTS="pre ft-fd ft-polyfit"   one grid, no baselines
+##   make table2 PRE_FIELDS=DIR       take DIR/SHAPE.ckpt as the pre-trained fields (of TABLE2_ARCHS' one arch)
 ##   make table2 FULL=1               the paper's ensembles and 4000 steps (hours here)
-TABLE2_SHAPES ?= bunny cow hand homer
+TABLE2_SHAPES ?= $(SHAPES)
+TABLE2_ARCHS  ?= ngp dense
+PRE_FIELDS    ?=
 T2      := $(RUNS)/table2-$(ARCH)$(if $(FULL),-full,)
-T2_VARIANTS := pre eikonal fd-eikonal ft-fd ft-polyfit
+T2_VARIANTS ?= pre eikonal fd-eikonal ft-fd ft-polyfit
 ifeq ($(FULL),1)
 FT_POLY_OPTS := --steps 4000 --sigmas 1e-3,6e-3 --pool-size 262144 --k 256
 FT_FD_OPTS   := --steps 4000 --hs 0.0625,0.03125,0.015625,0.0078125,0.00390625 --pool-size 262144
 T2_EVAL_OPTS := --eval-points 262144 --mc-resolution 256
 else
-FT_POLY_OPTS := --steps 400 --sigma 1e-2 --lambda 3e-4 --pool-size 262144 --compile
-FT_FD_OPTS   := --steps 400 --hs 0.015625 --lambda 3e-4 --pool-size 262144 --compile
+FT_POLY_OPTS :=
+FT_FD_OPTS   := --hs 0.015625
 T2_EVAL_OPTS := --eval-points 8192 --mc-resolution 128
 endif
 
-table2: $(T2)/table2.md
+table2:
+	$(foreach a,$(TABLE2_ARCHS),$(MAKE) table2-arch ARCH=$(a) &&) true
+
+## table2-arch: Table 2 for one grid, ARCH (ngp, dense or triplane) in $(RUNS)/table2-ARCH
+table2-arch: $(T2)/table2.md
 
 # trained fields depend on their mesh order-only: ../shared is laid anew each session and
 # its fresh timestamps must not retrain existing fields
@@ -293,9 +301,15 @@ table2: $(T2)/table2.md
 $(T2)/table2.md: $(foreach s,$(TABLE2_SHAPES),$(T2_VARIANTS:%=$(T2)/$(s).%.eval.json))
 	$(BIN)/python benchmarks/tables.py table2 $@ $(T2) $(TABLE2_SHAPES)
 
+ifeq ($(PRE_FIELDS),)
 $(T2)/%.pre.ckpt: | $(MESHES)/%.obj
 	@mkdir -p $(T2)
 	$(HNF) train $| -o $@ --arch $(ARCH) $(TRAIN_OPTS) --force --quiet --json > $(T2)/$*.pre.run.json
+else
+$(T2)/%.pre.ckpt: | $(PRE_FIELDS)/%.ckpt
+	@mkdir -p $(T2)
+	cp $| $@
+endif
 
 $(T2)/%.eikonal.ckpt: | $(MESHES)/%.obj
 	@mkdir -p $(T2)

@@ -185,6 +185,21 @@ def test_surface_weight_holds_the_zero_level_set(sphere_m, exact_reference):
     assert drift_held < drift_plain
 
 
+def test_warmup_and_weight_average_act(sphere_m, exact_reference):
+    """The ramp changes the run; the weight average leaves the iterates (and losses) as they
+    were and changes only the weights the member ends with."""
+    base = FinetuneConfig(sigmas=(3e-2,), steps=20, **FAST)
+    plain = finetune(sphere_m, base, reference=exact_reference)
+    ramped = finetune(sphere_m, replace(base, warmup=10), reference=exact_reference)
+    assert ramped.members[0].final_loss != plain.members[0].final_loss
+    averaged = finetune(sphere_m, replace(base, weight_average=0.5), reference=exact_reference)
+    # same iterates as the plain run (the average does not feed back), different end weights
+    assert averaged.members[0].final_loss == plain.members[0].final_loss
+    last = dict(plain.field.named_parameters())
+    ended = dict(averaged.field.named_parameters())
+    assert any(not torch.equal(last[name], ended[name]) for name in last)
+
+
 def test_ensemble_keeps_the_sensible_sigma(sphere_m, exact_reference):
     before = _state(sphere_m)
     cfg = FinetuneConfig(sigmas=(0.5, 3e-2), steps=40, **FAST)
@@ -258,7 +273,8 @@ def test_finetune_pool_mix_and_targets(sphere_m):
     dict(batch=0), dict(pool_size=-3), dict(k=4), dict(sampler="halton"), dict(holdout=0),
     dict(judge_sigma=0.0), dict(eval_every=0), dict(steps=2.5), dict(lr_final=0.0), dict(lr_final=float("nan")),
     dict(sigmas=(2.0,)), dict(fresh_consistency=-0.1), dict(fresh_consistency=float("inf")),
-    dict(surface_weight=-1.0), dict(surface_weight=float("nan")),
+    dict(surface_weight=-1.0), dict(surface_weight=float("nan")), dict(warmup=-1), dict(warmup=2.5),
+    dict(weight_average=1.0), dict(weight_average=-0.1),
 ])
 def test_bad_finetune_config(overrides):
     with pytest.raises(HnfUsageError):

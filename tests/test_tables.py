@@ -55,3 +55,27 @@ def test_table2_without_reports_writes_nothing(tmp_path, capsys):
     assert main(["table2", str(out), str(tmp_path), "bunny", "cow"]) == 1
     assert "no evaluation reports" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def _ad_report(ang, chamfer, fscore):
+    row = {"target": "normals", "method": "ad", "parameter": None, "value": None, "l2": ang / 60, "ang_deg": ang,
+           "aa1": 50.0, "aa2": 70.0, "seconds": 1.0}
+    return {"rows": [row], "eval_points": 100, "surface": {"chamfer": chamfer, "fscore": fscore}}
+
+
+def test_table2_checks_each_target():
+    """Issue 20's targets per shape: angle ratio, Chamfer change, F-score change, polyfit < FD, time."""
+    from hnf_cli.evaluation.tables import table2_markdown
+
+    shapes = {
+        "bunny": {"pre": _ad_report(6.0, 1.00e-2, 0.700), "ft-fd": _ad_report(2.0, 1.01e-2, 0.699),
+                  "ft-polyfit": _ad_report(1.5, 1.015e-2, 0.695)},
+        "cow": {"pre": _ad_report(10.0, 1.00e-2, 0.700), "ft-fd": _ad_report(3.5, 1.01e-2, 0.699),
+                "ft-polyfit": _ad_report(4.0, 1.03e-2, 0.680)},
+    }
+    runs = {"bunny": {"ft-polyfit": {"total_seconds": 120.0}}, "cow": {"ft-polyfit": {"total_seconds": 400.0}}}
+    text = table2_markdown(shapes, runs)
+    assert "- bunny: angle ratio 0.25, Chamfer +1.5 %, F-score -0.50 points, FD targets 2.00 deg, 120 s -> met" in text
+    assert "- cow: angle ratio 0.40, Chamfer +3.0 %, F-score -2.00 points, FD targets 3.50 deg, 400 s -> " \
+           "MISSED: angle, Chamfer, F-score, polyfit < FD, time" in text
+    assert "All targets met on 1 of 2 shapes." in text

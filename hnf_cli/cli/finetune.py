@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from hnf_cli.cli.options import (
+    CompileOpt,
     ConfigOpt,
     DeviceOpt,
     FieldArg,
@@ -43,7 +44,13 @@ def finetune(
     target: Annotated[str, typer.Option("--target", help="polyfit or fd targets.")] = "polyfit",
     hs: Annotated[Optional[str], typer.Option("--hs", help="FD target steps, comma-separated (the paper: "
                                               "2/2^i, 5 <= i <= 9).")] = None,
-    steps: Annotated[int, typer.Option("--steps", help="Adam steps per member (the paper: 4000).")] = 400,
+    steps: Annotated[Optional[int], typer.Option("--steps", help="Adam steps per member (the paper: 4000; "
+                                                 "default 600).")] = None,
+    warmup: Annotated[Optional[int], typer.Option("--warmup", help="Steps of a linear learning-rate ramp "
+                                                  "(0: none, the paper's; default 100).")] = None,
+    weight_average: Annotated[Optional[float], typer.Option("--weight-average", help="Decay of an exponential "
+                                                            "average of the weights, the member's result (0: the "
+                                                            "last step's, the paper's; default 0.99).")] = None,
     lr: Annotated[float, typer.Option("--lr", help="Adam learning rate (the paper: 2e-3, constant).")] = 2e-3,
     lr_final: Annotated[Optional[float], typer.Option("--lr-final", help="Decay the learning rate exponentially "
                                                       "to this value at the last step (default: constant).")]
@@ -51,8 +58,13 @@ def finetune(
     fresh_consistency: Annotated[float, typer.Option("--fresh-consistency", help="Std of fresh points near the "
                                                      "batch for an extra |F - M|^2 term (0: the paper's loss).")]
     = 0.0,
-    lam: Annotated[float, typer.Option("--lambda", help="Weight of the gradient-matching term (the paper: 1; "
-                                       "3e-4 measured better here, see README).")] = 3e-4,
+    lam: Annotated[Optional[float], typer.Option("--lambda", help="Weight of the gradient-matching term (the "
+                                                 "paper: 1; default 3e-3, measured with --surface-weight, see "
+                                                 "docs/commands.md).")] = None,
+    surface_weight: Annotated[Optional[float], typer.Option("--surface-weight", help="Extra weight of |F|^2 at "
+                                                            "the pool's points on M's surface, which holds the "
+                                                            "surface in place (0: the paper's loss; default 10).")]
+    = None,
     batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 4096,
     pool_size: Annotated[int, typer.Option("--pool-size", help="Points whose targets are computed once.")]
     = 2**18,
@@ -72,10 +84,7 @@ def finetune(
     frame: FrameOpt = None,
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
-    compile_field: Annotated[bool, typer.Option("--compile", help="Evaluate the frozen field M through "
-                                                "torch.compile for the pool, the targets and the judge (about 4x "
-                                                "faster there, after a one-off ~20 s compilation); the "
-                                                "double-backward steps stay eager.")] = False,
+    compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,
@@ -94,7 +103,8 @@ def finetune(
     member_hs = parse_floats(hs, "--hs") if hs else (2 / 128,)
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = finetune_field(checkpoint, output, sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
-                            lr_final=lr_final, fresh_consistency=fresh_consistency, lam=lam, batch=batch,
+                            lr_final=lr_final, fresh_consistency=fresh_consistency, lam=lam,
+                            surface_weight=surface_weight, warmup=warmup, weight_average=weight_average, batch=batch,
                             pool_size=pool_size, k=k, sampler=sampler, mesh=mesh, eval_points=eval_points, plot=plot,
                             resume=resume, save_every=save_every, seed=seed, device=device,
                             compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)

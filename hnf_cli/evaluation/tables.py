@@ -127,6 +127,10 @@ TABLE2_VARIANTS: tuple[tuple[str, str], ...] = (
 with the regulariser)."""
 
 
+TABLE2_TARGETS: dict[str, float] = {"angle_ratio": 0.3, "chamfer": 0.02, "fscore_points": 1.0, "seconds": 300.0}
+"""Issue 20's targets for polynomial-fit fine-tuning against the pre-trained field."""
+
+
 def _run_seconds(run: dict[str, Any] | None) -> float:
     """Wall time of the job that made a variant (train or finetune report)."""
     if not run:
@@ -175,11 +179,14 @@ def table2_markdown(shapes: dict[str, dict[str, dict[str, Any]]],
             lines.append(f"| {shape} | {label} | {row['l2']:.4f} | {row['ang_deg']:.2f} | {row['aa1']:.2f} | "
                          f"{row['aa2']:.2f} | {row['cd']:.3e} | {row['fscore']:.2f} | {row['seconds']:.0f} | "
                          f"{_run_choice(runs.get(shape, {}).get(variant))} |")
-        pre, ours = variants.get("pre"), variants.get("ft-polyfit")
+        pre, ours, fd = variants.get("pre"), variants.get("ft-polyfit"), variants.get("ft-fd")
         if pre and ours:
             a0, a1 = _rows(pre)[0]["ad"]["ang_deg"], _rows(ours)[0]["ad"]["ang_deg"]
             c0, c1 = pre["surface"]["chamfer"], ours["surface"]["chamfer"]
-            checks.append((shape, a1 / a0, c1 / c0 - 1))
+            f0, f1 = pre["surface"]["fscore"], ours["surface"]["fscore"]
+            a_fd = _rows(fd)[0]["ad"]["ang_deg"] if fd else None
+            checks.append((shape, a1 / a0, c1 / c0 - 1, 100 * (f1 - f0), a1, a_fd,
+                           _run_seconds(runs.get(shape, {}).get("ft-polyfit"))))
     for variant, label in TABLE2_VARIANTS:
         if variant not in sums:
             continue
@@ -188,12 +195,25 @@ def table2_markdown(shapes: dict[str, dict[str, dict[str, Any]]],
                      f"{m['aa2']:.2f} | {m['cd']:.3e} | {m['fscore']:.2f} | {m['seconds']:.0f} | |")
     out = lines + [""]
     if checks:
-        out.append("Polynomial-fit fine-tuning against the pre-trained field (target: AD angle ratio <= 0.5, "
-                   "Chamfer change within +-5 %):")
+        out.append(f"Polynomial-fit fine-tuning against the pre-trained field (targets: AD angle ratio <= "
+                   f"{TABLE2_TARGETS['angle_ratio']}, Chamfer change <= +{100 * TABLE2_TARGETS['chamfer']:.0f} %, "
+                   f"F-score within {TABLE2_TARGETS['fscore_points']:.0f} point, polyfit targets better than FD "
+                   f"targets, fine-tuning <= {TABLE2_TARGETS['seconds']:.0f} s):")
         out.append("")
-        for shape, ratio, cd in checks:
-            ok = ratio <= 0.5 and abs(cd) <= 0.05
-            out.append(f"- {shape}: angle ratio {ratio:.2f}, Chamfer {100 * cd:+.1f} % -> {'met' if ok else 'MISSED'}")
+        met_all = 0
+        for shape, ratio, cd, df, a_poly, a_fd, seconds in checks:
+            misses = [name for name, bad in (
+                ("angle", not ratio <= TABLE2_TARGETS["angle_ratio"]),
+                ("Chamfer", not cd <= TABLE2_TARGETS["chamfer"]),
+                ("F-score", not abs(df) <= TABLE2_TARGETS["fscore_points"]),
+                ("polyfit < FD", a_fd is not None and not a_poly < a_fd),
+                ("time", seconds > TABLE2_TARGETS["seconds"])) if bad]
+            met_all += not misses
+            vs_fd = "" if a_fd is None else f", FD targets {a_fd:.2f} deg"
+            out.append(f"- {shape}: angle ratio {ratio:.2f}, Chamfer {100 * cd:+.1f} %, F-score {df:+.2f} points"
+                       f"{vs_fd}, {seconds:.0f} s -> " + ("met" if not misses else "MISSED: " + ", ".join(misses)))
+        out.append("")
+        out.append(f"All targets met on {met_all} of {len(checks)} shapes.")
     return "\n".join(out) + "\n"
 
 

@@ -12,6 +12,7 @@ from hnf_cli.jobs.common import (
     SILENT,
     Reporter,
     check_seed,
+    compile_wanted,
     finish_resume_state,
     load_truth,
     resolve_device,
@@ -35,12 +36,14 @@ class FinetuneReport:
 
 def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
                    sigmas: tuple[float | str, ...] = (1e-2,),
-                   target: str = "polyfit", hs: tuple[float, ...] = (2 / 128,), steps: int = 400, lr: float = 2e-3,
-                   lr_final: float | None = None, fresh_consistency: float = 0.0, lam: float = 3e-4,
+                   target: str = "polyfit", hs: tuple[float, ...] = (2 / 128,), steps: int | None = None,
+                   lr: float = 2e-3, warmup: int | None = None, weight_average: float | None = None,
+                   lr_final: float | None = None, fresh_consistency: float = 0.0, lam: float | None = None,
+                   surface_weight: float | None = None,
                    batch: int = 4096, pool_size: int = 2**18, k: int = 64, sampler: str = "shared",
                    mesh: Path | None = None, eval_points: int = 8192, plot: Path | None = None,
                    resume: bool = False, save_every: int = 100, seed: int = 0, device: str = "cpu",
-                   compile_field: bool = False, force: bool = False, reporter: Reporter = SILENT,
+                   compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT,
                    source: Any = None) -> FinetuneReport:
     """Fine-tune the field of ``checkpoint`` (M) with loss |F - M|^2 + lam ||grad_AD F - grad_hat M||^2.
 
@@ -48,7 +51,11 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     the normalised frame (``"auto"``: the field's own choice for normals, as ``hnf normals --sigma
     auto`` with this job's k and sampler); the best member is kept, judged by AD normal error against ``mesh``
     (else by agreement with M's polynomial-fit normals). ``plot`` writes each member's error
-    against wall time as a PNG.
+    against wall time as a PNG. ``steps``, ``warmup``, ``weight_average``, ``lam`` and
+    ``surface_weight`` default (None) to
+    :class:`~hnf_cli.training.finetune.FinetuneConfig`'s; ``compile_field`` None compiles when the
+    targets' field evaluations exceed :data:`~hnf_cli.jobs.common.COMPILE_BREAK_EVEN` and a C++
+    compiler works.
     """
     from hnf_cli.fields.checkpoint import save_checkpoint
     from hnf_cli.interop.sources import load_source
@@ -60,9 +67,13 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     check_seed(seed)
     auto = [i for i, value in enumerate(sigmas) if value == "auto"]
     given = tuple(METHODS["polyfit"].default if value == "auto" else value for value in sigmas)
-    config = FinetuneConfig(sigmas=given, target=target, hs=hs, steps=steps, lr=lr, lr_final=lr_final, lam=lam,
+    defaults = FinetuneConfig()
+    given_or_default = {name: getattr(defaults, name) if value is None else value for name, value in (
+        ("steps", steps), ("warmup", warmup), ("weight_average", weight_average), ("lam", lam),
+        ("surface_weight", surface_weight))}
+    config = FinetuneConfig(sigmas=given, target=target, hs=hs, lr=lr, lr_final=lr_final,
                             fresh_consistency=fresh_consistency, batch=batch, pool_size=pool_size, k=k,
-                            sampler=sampler, seed=seed).validated()
+                            sampler=sampler, seed=seed, **given_or_default).validated()
     check_output_path(output, force)
     if plot is not None:
         check_output_path(plot, force)
@@ -94,7 +105,8 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
                 update(member * config.steps + step, loss=value_term + config.lam * gradient_term)
 
         result = finetune(parent, config, reference=reference, progress=progress, status=reporter.note,
-                          state_path=state, save_every=save_every, settings=settings, compile_field=compile_field)
+                          state_path=state, save_every=save_every, settings=settings,
+                          compile_field=compile_wanted(compile_field, _target_evaluations(config)))
     sha = save_checkpoint(finetuned_checkpoint(result, parent), output, force=force)
     finish_resume_state(state)
     summary = result.to_dict()
@@ -115,3 +127,9 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
         reporter.warn("the fine-tuned field's autodiff normals are not better than the input's; try more --steps "
                       "or a lower --lr")
     return FinetuneReport(output=output, sha256=sha, result=result, report=report)
+
+
+def _target_evaluations(config: Any) -> int:
+    """Field evaluations of the members' targets (the job's bulk of gradient-free evaluations)."""
+    per_point = config.k if config.target == "polyfit" else 6
+    return len(config.members) * config.pool_size * per_point

@@ -6,7 +6,10 @@ Given the frozen pre-trained field ``M``, each ensemble member ``F`` starts as a
 
     |F(x) - M(x)|^2 + lam * ||grad_AD F(x) - g_hat(x)||^2
 
-with ``g_hat`` the polynomial-fit (or central-difference) gradient of ``M``.  ``M`` is
+with ``g_hat`` the polynomial-fit (or central-difference) gradient of ``M``; by default the
+value term weighs ``1 + surface_weight`` at the pool's points on M's zero level set, which
+holds F's surface on M's, the learning rate ramps up over ``warmup`` steps and the member
+ends as the exponential average of its weights (``weight_average``).  ``M`` is
 frozen, so the targets are computed once per member, on a pool of points drawn from M's
 own surface "as in training" (no mesh needed); batches are then drawn from that pool.
 One member is trained per sigma (or FD step h); the best one is kept, judged by the
@@ -32,13 +35,20 @@ import numpy as np
 import torch
 
 from hnf_cli.errors import HnfError, HnfUsageError
-from hnf_cli.evaluation.metrics import normal_metrics
 from hnf_cli.fields.checkpoint import Checkpoint
-from hnf_cli.fields.level_set import sample_zero_level_set
-from hnf_cli.geometry.sdf_samples import NEAR_SURFACE_STD, mix_counts
+from hnf_cli.geometry.sdf_samples import mix_counts
 from hnf_cli.methods import check_length
-from hnf_cli.operators import autodiff_gradient, finite_difference_gradient, polyfit_gradient
 from hnf_cli.operators.sampling import SAMPLERS
+from hnf_cli.training.finetune_data import (
+    TARGETS,
+    SelectionSet,
+    ad_normal_error,
+    compute_targets,
+    field_dim,
+    finetune_pool,
+    positive_int,
+    selection_set,
+)
 from hnf_cli.training.finetune_results import FinetuneResult, MemberSummary, finetuned_checkpoint, plot_accuracy_vs_time
 from hnf_cli.training.losses import gradient_matching_loss
 from hnf_cli.training.train import make_adam
@@ -60,9 +70,6 @@ __all__ = [
     "selection_set",
 ]
 
-TARGETS: tuple[str, ...] = ("polyfit", "fd")
-"""Operators that can supply the target gradients ``g_hat``."""
-
 FD_STEPS: tuple[float, ...] = tuple(2 / 2**i for i in range(5, 10))
 """The paper's ensemble of FD stencil sizes, {2/2^i : 5 <= i <= 9} (normalised frame)."""
 
@@ -73,9 +80,6 @@ ProgressFn = Callable[[int, int, float, float], object]
 """``progress(member_index, step, value_term, gradient_term)``, after every step (1-based)."""
 StatusFn = Callable[[str], object]
 """``status(message)``: one short line when a stage starts (pool, targets, member...)."""
-
-_FORWARD_CHUNK = 2**15
-
 
 @dataclass(frozen=True)
 class FinetuneConfig:
@@ -90,19 +94,21 @@ class FinetuneConfig:
     (central differences of M, one member per step in ``hs``)."""
     hs: tuple[float, ...] = (2 / 128,)
     """Ensemble of FD steps for ``target = fd`` (the paper: :data:`FD_STEPS`)."""
-    steps: int = 400
-    """Adam steps per member (the paper: 4000 on a GPU)."""
+    steps: int = 600
+    """Adam steps per member (the paper: 4000 on a GPU). 600 with the ramp and the weight
+    average; 1000 plain steps were worse than 400 on the bunny (the error wanders)."""
     lr: float = 2e-3
     """Adam learning rate (the paper's, constant)."""
     lr_final: float | None = None
     """Learning rate at the last step, reached by exponential decay from ``lr``
     (None: constant ``lr``, as the paper)."""
-    lam: float = 3e-4
+    lam: float = 3e-3
     """Weight of the gradient-matching term against the consistency term. The paper
-    used 1; on the bunny (lr 2e-3, 250 steps) 1 left the surface shifted by 8e-3
-    (mean |F| on mesh points; 2e-4 before). With a 2^18 pool and 400 steps, 1e-3 / 3e-4
-    gave AD angle 2.25 / 2.13 deg on the bunny (7.73 before; Chamfer +2.5 / +1.2 %) and
-    5.86 / 6.31 deg on the cow (12.82; Chamfer +7.5 / +5.1 %)."""
+    used 1, which moved the surface here. Chosen with ``surface_weight`` 10, ``warmup`` 100,
+    ``weight_average`` 0.99 and 600 steps on the bunny and fandisk fields (ground-truth
+    points and Chamfer samples of seed 1; Table 2 reports seed 0): AD angle ratio
+    0.30 / 0.28, Chamfer +0.2 / +1.6 %; lambda 1e-2 gave 0.29 / 0.24 at +1.2 / +3.7 %
+    (docs/commands.md lists every variant tried)."""
     batch: int = 4096
     """Points per step, drawn with replacement from the pool."""
     pool_size: int = 2**18
@@ -134,7 +140,16 @@ class FinetuneConfig:
     the batch's pool points plus N(0, std^2) noise, with |F - M|^2 on them (M's values
     by a plain forward pass). 0: off (the paper's loss). Hash collisions make a change
     at the pool points move the field elsewhere; fresh points anchor the surface there."""
-    surface_weight: float = 0.0
+    warmup: int = 100
+    """Steps over which the learning rate ramps linearly up to ``lr`` (0: none, the paper's).
+    Adam with instant-ngp's eps moves every touched table entry by about ``lr`` at the first
+    steps, whatever its gradient: without a ramp the AD error first rises several-fold."""
+    weight_average: float = 0.99
+    """Decay of an exponential moving average of the member's weights, updated after every
+    step; the member ends as (and its curve judges) the average (0: off, the last
+    iterate). Adam's steps leave the AD error wandering by a few tenths of a degree from
+    step to step; the average smooths that out."""
+    surface_weight: float = 10.0
     """Extra weight of the value term at the pool's points on M's zero level set: there
     the term is ``(1 + surface_weight) |F|^2``, which holds F's zero level set on M's
     (0: the paper's loss; a pool passed in by the caller has no such points)."""
@@ -165,9 +180,13 @@ class FinetuneConfig:
         sigmas = _lengths(self.sigmas, "--sigmas")
         hs = _lengths(self.hs, "--hs")
         for name in ("steps", "batch", "pool_size", "k", "holdout", "judge_k", "curve_points"):
-            _positive_int(getattr(self, name), name)
+            positive_int(getattr(self, name), name)
         if self.eval_every is not None:
-            _positive_int(self.eval_every, "eval_every")
+            positive_int(self.eval_every, "eval_every")
+        if isinstance(self.warmup, bool) or not isinstance(self.warmup, (int, np.integer)) or self.warmup < 0:
+            raise HnfUsageError(f"--warmup must be an integer >= 0, got {self.warmup!r}")
+        if not (isinstance(self.weight_average, (int, float)) and 0 <= self.weight_average < 1):
+            raise HnfUsageError(f"--weight-average must be in [0, 1), got {self.weight_average!r}")
         if not (isinstance(self.surface_weight, (int, float)) and math.isfinite(self.surface_weight)
                 and self.surface_weight >= 0):
             raise HnfUsageError(f"--surface-weight must be a number >= 0, got {self.surface_weight!r}")
@@ -210,164 +229,6 @@ def _lengths(values: Iterable[float] | float, name: str) -> tuple[float, ...]:
     return out
 
 
-def _positive_int(value: Any, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise HnfUsageError(f"--{name.replace('_', '-')} must be a positive integer, got {value!r}")
-
-
-# --------------------------------------------------------------------------- data
-
-
-def _field_dim(field_m: Callable, default: int = 3) -> int:
-    config = getattr(field_m, "config", None)
-    return int(getattr(config, "dim", default))
-
-
-_LEVEL_SET_CHUNK = 2**14
-_CHUNK_SEED_STRIDE = 104729
-
-
-def _level_set_points(field_m: Callable, count: int, dim: int, seed: int,
-                      device: str | torch.device) -> torch.Tensor:
-    """``count`` points on M's zero level set, found in rounds of at most 2^14 points
-    (one :func:`sample_zero_level_set` call each, with its own seed), so that a large
-    pool never runs into that function's cap on candidate batches."""
-    parts = []
-    for i, start in enumerate(range(0, count, _LEVEL_SET_CHUNK)):
-        n = min(_LEVEL_SET_CHUNK, count - start)
-        parts.append(sample_zero_level_set(field_m, n, dim=dim, seed=seed + _CHUNK_SEED_STRIDE * i,
-                                           device=device).float())
-    return torch.cat(parts)
-
-
-def finetune_pool(field_m: Callable[[torch.Tensor], torch.Tensor], count: int, seed: int = 0,
-                  device: str | torch.device = "cpu", *, dim: int | None = None) -> torch.Tensor:
-    """Fine-tuning points drawn "as in training" from M's own surface.
-
-    Parameters
-    ----------
-    field_m
-        The (frozen) pre-trained field, normalised frame.
-    count
-        Number of points.
-    seed
-        Seeds the level-set search, the noise and the uniform points.
-    device
-        Device of the returned points.
-    dim
-        Spatial dimension (default: ``field_m.config.dim``, else 3).
-
-    Returns
-    -------
-    torch.Tensor
-        ``(count, dim)`` float32, in the mix of
-        :func:`~hnf_cli.geometry.sdf_samples.mix_counts`: the first 1/2 on M's zero
-        level set; the next 3/8 are the first of those points plus N(0, 0.01^2) noise
-        (clamped to the cube; reusing them saves ~40% of the level-set search, the
-        pool's main cost); the last 1/8 uniform in [-1, 1]^dim.
-    """
-    _positive_int(count, "pool_size")
-    dim = _field_dim(field_m) if dim is None else dim
-    on, near, uniform = mix_counts(count)
-    surface = _level_set_points(field_m, max(on, 1), dim, seed, device)
-    gen = torch.Generator().manual_seed(seed + 1)
-    noise = torch.randn(near, dim, generator=gen) * NEAR_SURFACE_STD
-    near_pts = (surface[:near] + noise.to(surface.device)).clamp(-1, 1)
-    uni = (torch.rand(uniform, dim, generator=gen) * 2 - 1).to(surface.device)
-    return torch.cat([surface[:on], near_pts, uni]).to(device)
-
-
-@torch.no_grad()
-def _values(field_m: Callable, points: torch.Tensor) -> torch.Tensor:
-    return torch.cat([field_m(points[i:i + _FORWARD_CHUNK]).reshape(-1)
-                      for i in range(0, len(points), _FORWARD_CHUNK)])
-
-
-def compute_targets(field_m: Callable[[torch.Tensor], torch.Tensor], points: torch.Tensor, *,
-                    target: str = "polyfit", value: float, k: int = 64, sampler: str = "shared",
-                    seed: int = 0, progress: Callable[[int], object] | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Targets of the fine-tuning loss, computed once (M is frozen).
-
-    Parameters
-    ----------
-    field_m
-        The frozen pre-trained field M.
-    points
-        ``(P, m)`` pool points.
-    target
-        ``polyfit`` (linear fit, width ``value`` = sigma, ``k`` samples from ``sampler``)
-        or ``fd`` (central differences, step ``value`` = h; ``k``/``sampler`` unused).
-    seed
-        Seed of the fit's sampler.
-    progress
-        Called with the number of finished points (per chunk of the operator).
-
-    Returns
-    -------
-    tuple of torch.Tensor
-        ``values`` ``(P,)`` = M(x) and ``gradients`` ``(P, m)`` = g_hat(x), detached.
-    """
-    if target == "polyfit":
-        grads = polyfit_gradient(field_m, points, sigma=value, k=k, sampler=sampler, seed=seed, progress=progress)
-    elif target == "fd":
-        grads = finite_difference_gradient(field_m, points, h=value, progress=progress)
-    else:
-        raise HnfUsageError(f"unknown fine-tuning target {target!r}; choose one of: {', '.join(TARGETS)}")
-    return _values(field_m, points).detach(), grads.detach()
-
-
-# ---------------------------------------------------------------------- selection
-
-
-@dataclass
-class SelectionSet:
-    """Points and normals that members are judged on (normalised frame)."""
-
-    points: torch.Tensor
-    """``(N, m)`` points on the field's device."""
-    normals: np.ndarray
-    """``(N, m)`` reference normals."""
-    criterion: str
-    """``mesh`` (ground truth given) or ``polyfit-agreement`` (M's own smoothed normals)."""
-    seconds: float = 0.0
-    """Time spent building it."""
-
-
-def selection_set(field_m: Callable[[torch.Tensor], torch.Tensor], config: FinetuneConfig,
-                  reference: Any = None, device: str | torch.device = "cpu") -> SelectionSet:
-    """The points and normals that judge the members.
-
-    With ``reference`` (an object with ``.points``, normalised torch ``(N, m)``, and
-    ``.normals`` ``(N, m)``, e.g. :class:`~hnf_cli.evaluation.evaluate.GroundTruthInField`)
-    the criterion is ``mesh``. Otherwise ``config.holdout`` points on M's zero level set
-    (a seed different from the pool's) with M's polynomial-fit normals (Sobol sampler,
-    ``config.judge_k`` samples, sigma ``config.judge``): ``polyfit-agreement``.
-    """
-    start = time.perf_counter()
-    if reference is not None:
-        points = torch.as_tensor(reference.points).float().to(device)
-        normals = reference.normals
-        normals = normals.detach().cpu().numpy() if isinstance(normals, torch.Tensor) else np.asarray(normals)
-        if points.ndim != 2 or normals.shape != tuple(points.shape) or len(points) == 0:
-            raise HnfUsageError(f"reference points {tuple(points.shape)} and normals {normals.shape} must be "
-                                "matching non-empty (N, m) arrays")
-        return SelectionSet(points, normals.astype(np.float64), "mesh", time.perf_counter() - start)
-    points = _level_set_points(field_m, config.holdout, _field_dim(field_m), config.seed + 7919, device)
-    judge = polyfit_gradient(field_m, points, sigma=config.judge, k=config.judge_k, sampler="sobol",
-                             seed=config.seed)
-    return SelectionSet(points, judge.double().cpu().numpy(), "polyfit-agreement", time.perf_counter() - start)
-
-
-def ad_normal_error(field_f: Callable[[torch.Tensor], torch.Tensor], selection: SelectionSet,
-                    limit: int | None = None) -> dict[str, Any]:
-    """Normal metrics (``ang_deg``, ``aa1``, ``aa2``, ``l2``, ...) of the AD gradient of
-    ``field_f`` on the (first ``limit``) selection points."""
-    points = selection.points if limit is None else selection.points[:limit]
-    grad = autodiff_gradient(field_f, points)
-    return normal_metrics(grad.detach().double().cpu().numpy(), selection.normals[:len(points)])
-
-
 # ------------------------------------------------------------------------- driver
 
 
@@ -401,7 +262,9 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         trained = compile_field(model, training=True)
     optimizer = make_adam(list(model.parameters()), config.lr, device)
     decay = 1.0 if config.lr_final is None else (config.lr_final / config.lr) ** (1.0 / max(config.steps - 1, 1))
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
+    warmup = config.warmup
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda i: decay ** i * (min(1.0, (i + 1) / warmup) if warmup > 0 else 1.0))
     generator = torch.Generator(device=device).manual_seed(config.seed)
     curve: list[tuple[float, int, float]] = [(targets_seconds, 0, curve_start)]
     value_terms: list[float] = []
@@ -410,6 +273,8 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
     train_seconds = 0.0
     diverged = False
     first_step = 1
+    parameters = list(model.parameters())
+    average = [p.detach().clone() for p in parameters] if config.weight_average > 0 else None
     if resume is not None:
         model.load_state_dict(resume["model"])
         optimizer.load_state_dict(resume["optimizer"])
@@ -418,6 +283,9 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         curve = [tuple(c) for c in resume["curve"]]
         value_terms, gradient_terms, totals = resume["value_terms"], resume["gradient_terms"], resume["totals"]
         train_seconds, first_step = resume["train_seconds"], resume["step"] + 1
+        if average is not None:
+            for kept, saved in zip(average, resume["average"]):
+                kept.copy_(saved)
         if progress is not None:
             progress(index, resume["step"], value_terms[-1], gradient_terms[-1])
     if status is not None:
@@ -439,6 +307,9 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         total.backward()
         optimizer.step()
         scheduler.step()
+        if average is not None:
+            with torch.no_grad():
+                torch._foreach_lerp_(average, [p.detach() for p in parameters], 1 - config.weight_average)
         t, v, g = float(total.detach()), float(v_term.detach()), float(g_term.detach())
         train_seconds += time.perf_counter() - tick
         totals.append(t)
@@ -450,8 +321,9 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
             diverged = True
             break
         if step % config.curve_every == 0 or step == config.steps:
-            model.eval()
-            err = ad_normal_error(model, selection, config.curve_points)["ang_deg"]
+            judged = _averaged_copy(model, average) if average is not None else model
+            judged.eval()
+            err = ad_normal_error(judged, selection, config.curve_points)["ang_deg"]
             model.train()
             curve.append((targets_seconds + train_seconds, step, err))
         if save is not None and save_every > 0 and step % save_every == 0 and step < config.steps:
@@ -459,7 +331,11 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
                   "scheduler": scheduler.state_dict(),
                   "generator": generator.get_state(), "curve": [list(c) for c in curve],
                   "value_terms": value_terms, "gradient_terms": gradient_terms, "totals": totals,
-                  "train_seconds": train_seconds})
+                  "train_seconds": train_seconds, "average": average})
+    if average is not None and not diverged:
+        with torch.no_grad():
+            for p, kept in zip(parameters, average):
+                p.copy_(kept)
     model.eval()
     if diverged:
         metrics: dict[str, Any] = {"ang_deg": math.inf}
@@ -476,6 +352,15 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         seconds_per_step=train_seconds / max(len(totals), 1), curve=curve, value_terms=value_terms,
         gradient_terms=gradient_terms, diverged=diverged, steps_done=len(totals))
     return summary, (None if diverged else model)
+
+
+def _averaged_copy(model: torch.nn.Module, average: list[torch.Tensor]) -> torch.nn.Module:
+    """A copy of ``model`` holding the averaged weights (``average``, in ``parameters()`` order)."""
+    copied = copy.deepcopy(model)
+    with torch.no_grad():
+        for p, kept in zip(copied.parameters(), average):
+            p.copy_(kept)
+    return copied
 
 
 def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: FinetuneConfig | None = None, *,
@@ -548,8 +433,8 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
             value_weights[:mix_counts(len(pool))[0]] += config.surface_weight
     else:
         pool = torch.as_tensor(pool, dtype=torch.float32, device=device)
-        if pool.ndim != 2 or pool.shape[1] != _field_dim(frozen) or len(pool) == 0:
-            raise HnfUsageError(f"pool must be a non-empty (P, {_field_dim(frozen)}) array, got {tuple(pool.shape)}")
+        if pool.ndim != 2 or pool.shape[1] != field_dim(frozen) or len(pool) == 0:
+            raise HnfUsageError(f"pool must be a non-empty (P, {field_dim(frozen)}) array, got {tuple(pool.shape)}")
     if status is not None:
         status("preparing the selection set" + ("" if reference is not None else " (M's polyfit normals)"))
     selection = selection_set(evaluator, config, reference, device)
