@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 RUNS   ?= runs
 MESHES ?= ../shared/meshes
 
-.PHONY: help setup demo test lint docs bench bench-fields bench-operators render mesh table1 table2 table2-arch image-gradients collisions advection advection-checks clean
+.PHONY: help setup demo test lint docs bench bench-fields bench-operators render mesh table1 table2 table2-arch bench-finetune image-gradients collisions advection advection-checks clean
 
 # `make` alone lists the targets (below) instead of installing anything
 .DEFAULT_GOAL := help
@@ -261,6 +261,18 @@ $(T1)/%.eval.json: $(T1)/%.ckpt
 	$(HNF) evaluate $< --mesh $$m --sigma $$s --h $$h --gad-sigma $$g --sfd-h $$sh --curvature-sigma $$cs \
 	  --curvature-h $$ch $(EVAL_OPTS) -o $@.tmp.json --force --quiet > /dev/null; \
 	mv $@.tmp.json $@; mv $@.tmp.md $(T1)/$*.eval.md
+
+## bench-finetune: fine-tuning variants (the defaults, the old defaults, no surface weight) on
+##   FT_CALIBRATION shapes' pre-trained fields in $(RUNS)/table2-ngp, judged on seed-1 points:
+##   AD angle ratio, Chamfer, F-score, surface drift (how hnf finetune's defaults were chosen)
+FT_CALIBRATION ?= bunny fandisk
+comma := ,
+space := $(empty) $(empty)
+bench-finetune:
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python benchmarks/bench_finetune.py --fields $(RUNS)/table2-ngp \
+	  --meshes $(MESHES) --shapes $(subst $(space),$(comma),$(strip $(FT_CALIBRATION))) --points-seed 1 \
+	  --variant default= --variant old-default=lam:3e-4,surface_weight:0,warmup:0,weight_average:0,steps:400 \
+	  --variant no-surface-weight=surface_weight:0 -o benchmarks/results/finetune-variants.jsonl
 
 ## table2: the paper's Table 2 (effect of fine-tuning) on TABLE2_SHAPES for each of TABLE2_ARCHS:
 ## per shape the pre-trained field, two baselines trained from scratch (eikonal, FD-eikonal,

@@ -12,7 +12,7 @@ and report, against the shape's mesh, on ground-truth points of ``--points-seed`
 Calibrate on points (and Chamfer samples) of seed 1, report on seed 0, so that a
 default chosen here is not judged on the points that chose it::
 
-    python benchmarks/bench_finetune.py --fields runs/fields --shapes bunny,fandisk \\
+    python benchmarks/bench_finetune.py --fields runs/table2-ngp --shapes bunny,fandisk \\
         --variant paper=lam:3e-4 --variant anchored=lam:1e-3,surface_weight:10 \\
         --points-seed 1 -o benchmarks/results/finetune-calibration.jsonl
 
@@ -77,7 +77,8 @@ def field_metrics(field, truth, ref_vertices, faces, *, resolution: int, seed: i
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--fields", default="runs/fields", help="folder of SHAPE.ckpt pre-trained fields")
+    parser.add_argument("--fields", default="runs/table2-ngp",
+                        help="folder of SHAPE.ckpt (or make table2's SHAPE.pre.ckpt) pre-trained fields")
     parser.add_argument("--meshes", default="../shared/meshes")
     parser.add_argument("--shapes", default="bunny")
     parser.add_argument("--variant", action="append", default=[], help="name=key:value,... (repeatable)")
@@ -91,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     for shape in args.shapes.split(","):
         ckpt_path = Path(args.fields) / f"{shape}.ckpt"
+        if not ckpt_path.exists():  # make table2's naming
+            ckpt_path = Path(args.fields) / f"{shape}.pre.ckpt"
         mesh = Path(args.meshes) / f"{shape}.obj"
         if not ckpt_path.exists() or not mesh.exists():
             print(f"skip {shape}: {ckpt_path} or {mesh} missing", file=sys.stderr)
