@@ -10,7 +10,8 @@ centre, by each operator, with the Sobel gradient of the image (the paper's metr
 angle weighted by the Sobel magnitude, one-pixel border left out). FD's step h and the
 fit's sigma are each the best of a small sweep on a random subset of pixels, scored by the
 same metric (as ``hnf sweep-sigma`` does against a mesh). Fine-tuning (``finetune``)
-trains on all pixel centres with the polynomial-fit targets at that sigma. Writes
+trains the grid (M's MLP held) on all pixel centres with the polynomial-fit targets at
+that sigma, lambda 1e-6 and lr 2e-3 decaying to 1e-4 (chosen on ``astronaut-grey``). Writes
 ``metrics.json``, ``image-gradients.png`` and ``gradients.npz`` (the images and every
 ``(H, W, 2)`` gradient, x then y) into ``--out``.
 """
@@ -66,9 +67,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "(colour ones turned grey; NAME-grey accepted)")
     p.add_argument("--steps", type=int, default=1000, help="Adam steps of the image fit")
     p.add_argument("--finetune-steps", type=int, default=1000, help="Adam steps of fine-tuning")
-    p.add_argument("--finetune-lr", type=float, default=5e-4,
-                   help="fine-tuning learning rate (the paper: 2e-2; 5e-4 measured better here)")
-    p.add_argument("--finetune-lam", type=float, default=1e-3, help="weight of the gradient term (the paper's)")
+    p.add_argument("--finetune-lr", type=float, default=2e-3,
+                   help="fine-tuning learning rate at the first step (the paper: 2e-2, constant)")
+    p.add_argument("--finetune-lr-final", type=float, default=1e-4,
+                   help="fine-tuning learning rate at the last step (exponential decay)")
+    p.add_argument("--finetune-lam", type=float, default=1e-6,
+                   help="weight of the gradient term (the paper: 1e-3; chosen on astronaut-grey, "
+                   "docs/applications.md)")
+    p.add_argument("--finetune-mlp", action="store_true",
+                   help="fine-tune the MLP too (default: the grid only, M's MLP held)")
     p.add_argument("--sweep-pixels", type=int, default=2**14, help="random pixels scoring the h / sigma sweeps")
     p.add_argument("--seed", type=int, default=0, help="seeds the weights, the batches and the samplers")
     p.add_argument("--zoom", type=lambda t: tuple(int(v) for v in t.split(",")), default=None, metavar="ROW,COL",
@@ -228,7 +235,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     # 4. fine-tune on all pixel centres (targets: the polynomial fit at sigma), then AD
     reference = gradient_reference(sobel, min(8192, len(candidates)), seed=args.seed + 1, mask=mask)
-    ft_config = FinetuneConfig(sigmas=(sigma,), steps=ft_steps, lr=args.finetune_lr, lam=args.finetune_lam,
+    ft_config = FinetuneConfig(sigmas=(sigma,), steps=ft_steps, lr=args.finetune_lr, lr_final=args.finetune_lr_final,
+                               lam=args.finetune_lam, freeze_mlp=not args.finetune_mlp,
                                batch=4096 if not args.quick else 1024, seed=args.seed, curve_points=4096,
                                **POLYFIT)
     result = finetune(field, ft_config, reference=reference, pool=pixel_centres(shape),

@@ -185,6 +185,21 @@ def test_surface_weight_holds_the_zero_level_set(sphere_m, exact_reference):
     assert drift_held < drift_plain
 
 
+def test_freeze_mlp_trains_the_grid_only(sphere_m, exact_reference):
+    """freeze_mlp: the MLP's weights come out as M's, the grid's moved, the AD normals still
+    improve; a module without grid_parameters() is refused with a usage error."""
+    result = finetune(sphere_m, FinetuneConfig(sigmas=(3e-2,), steps=30, freeze_mlp=True, **FAST),
+                      reference=exact_reference)
+    for mine, theirs in zip(result.field.mlp_parameters(), sphere_m.mlp_parameters(), strict=True):
+        assert torch.equal(mine, theirs)
+    assert any(not torch.equal(mine, theirs)
+               for mine, theirs in zip(result.field.grid_parameters(), sphere_m.grid_parameters(), strict=True))
+    assert result.error < result.pre_error
+    plain = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 1))
+    with pytest.raises(HnfUsageError, match="grid_parameters"):
+        finetune(plain, FinetuneConfig(freeze_mlp=True, **FAST), reference=exact_reference)
+
+
 def test_ensemble_keeps_the_sensible_sigma(sphere_m, exact_reference):
     before = _state(sphere_m)
     cfg = FinetuneConfig(sigmas=(0.5, 3e-2), steps=40, **FAST)
@@ -258,7 +273,7 @@ def test_finetune_pool_mix_and_targets(sphere_m):
     dict(batch=0), dict(pool_size=-3), dict(k=4), dict(sampler="halton"), dict(holdout=0),
     dict(judge_sigma=0.0), dict(eval_every=0), dict(steps=2.5), dict(lr_final=0.0), dict(lr_final=float("nan")),
     dict(sigmas=(2.0,)), dict(fresh_consistency=-0.1), dict(fresh_consistency=float("inf")),
-    dict(surface_weight=-1.0), dict(surface_weight=float("nan")),
+    dict(surface_weight=-1.0), dict(surface_weight=float("nan")), dict(freeze_mlp=1), dict(freeze_mlp="yes"),
 ])
 def test_bad_finetune_config(overrides):
     with pytest.raises(HnfUsageError):

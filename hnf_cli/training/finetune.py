@@ -138,6 +138,9 @@ class FinetuneConfig:
     """Extra weight of the value term at the pool's points on M's zero level set: there
     the term is ``(1 + surface_weight) |F|^2``, which holds F's zero level set on M's
     (0: the paper's loss; a pool passed in by the caller has no such points)."""
+    freeze_mlp: bool = False
+    """Train the grid only, holding M's MLP (a field with ``grid_parameters``/``mlp_parameters``,
+    e.g. :class:`~hnf_cli.fields.field.HybridField`). False: every parameter, the paper's."""
 
     @property
     def parameter(self) -> str:
@@ -173,6 +176,8 @@ class FinetuneConfig:
             raise HnfUsageError(f"--surface-weight must be a number >= 0, got {self.surface_weight!r}")
         if not (math.isfinite(self.fresh_consistency) and 0 <= self.fresh_consistency <= 1):
             raise HnfUsageError(f"--fresh-consistency must be in [0, 1], got {self.fresh_consistency!r}")
+        if not isinstance(self.freeze_mlp, bool):
+            raise HnfUsageError(f"freeze_mlp must be True or False, got {self.freeze_mlp!r}")
         if self.lr_final is not None and not (isinstance(self.lr_final, (int, float))
                                               and math.isfinite(self.lr_final) and self.lr_final > 0):
             raise HnfUsageError(f"--lr-final must be a positive number, got {self.lr_final!r}")
@@ -399,7 +404,11 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         from hnf_cli.fields.compiled import compile_field
 
         trained = compile_field(model, training=True)
-    optimizer = make_adam(list(model.parameters()), config.lr, device)
+    if config.freeze_mlp:
+        model.requires_grad_(False)
+        for parameter in model.grid_parameters():
+            parameter.requires_grad_(True)
+    optimizer = make_adam([p for p in model.parameters() if p.requires_grad], config.lr, device)
     decay = 1.0 if config.lr_final is None else (config.lr_final / config.lr) ** (1.0 / max(config.steps - 1, 1))
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
     generator = torch.Generator(device=device).manual_seed(config.seed)
@@ -531,6 +540,8 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
     field_m = checkpoint_or_field_m.field if isinstance(checkpoint_or_field_m, Checkpoint) else checkpoint_or_field_m
     if not isinstance(field_m, torch.nn.Module) or next(field_m.parameters(), None) is None:
         raise HnfUsageError("fine-tuning needs a checkpoint or a torch module with parameters")
+    if config.freeze_mlp and not callable(getattr(field_m, "grid_parameters", None)):
+        raise HnfUsageError(f"freeze_mlp needs a field with grid_parameters(), got {type(field_m).__name__}")
     device = next(field_m.parameters()).device
     frozen = copy.deepcopy(field_m).eval().requires_grad_(False)
     evaluator: torch.nn.Module = frozen
