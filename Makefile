@@ -325,7 +325,7 @@ $(T2)/%.eval.json: $(T2)/%.ckpt
 ## image-gradients: the paper's appendix B.2 on a photograph bundled with scikit-image:
 ##   fit a 2D hash-grid field, compare AD / FD / polynomial-fit / fine-tuned AD gradients
 ##   with the Sobel gradient; figure and metrics.json in $(RUNS)/image-gradients
-##   (8-10 minutes on 2 busy CPU cores; IMAGE=astronaut-grey for another image, THREADS=1)
+##   (5 minutes on 2 busy CPU cores; IMAGE=astronaut-grey for another image, THREADS=1)
 IMAGE ?= camera
 image-gradients:
 	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python examples/image_gradients.py --image $(IMAGE) \
