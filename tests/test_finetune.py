@@ -27,7 +27,9 @@ from hnf_cli.training.train import TrainConfig, train_sdf
 
 SPHERE = Sphere(0.5)
 # a small pool and short runs keep the whole file well under a minute on one core
-FAST = dict(pool_size=2**13, holdout=512, batch=1024)
+FAST = dict(pool_size=2**13, holdout=512, batch=1024, warmup=0, weight_average=0.0)
+"""Small, short runs: without the default ramp and weight average, which need more steps
+(test_default_schedule_improves covers them)."""
 
 
 def _tiny_field(max_res: int = 128) -> HybridField:
@@ -185,6 +187,17 @@ def test_surface_weight_holds_the_zero_level_set(sphere_m, exact_reference):
     assert drift_held < drift_plain
 
 
+def test_default_schedule_improves(sphere_m, exact_reference):
+    """The default loss and schedule (surface weight, ramp, weight average) over a run long
+    enough for them still lowers the AD error on independent exact surface points."""
+    cfg = FinetuneConfig(sigmas=(3e-2,), steps=200, pool_size=2**13, holdout=512, batch=1024)
+    assert cfg.warmup > 0 and cfg.weight_average > 0 and cfg.surface_weight > 0
+    result = finetune(sphere_m, cfg, reference=exact_reference)
+    pre = analytic_normal_error(sphere_m, SPHERE, count=2048, seed=99)["ad_normal_angle_deg"]
+    post = analytic_normal_error(result.field, SPHERE, count=2048, seed=99)["ad_normal_angle_deg"]
+    assert post < 0.7 * pre, (pre, post)
+
+
 def test_warmup_and_weight_average_act(sphere_m, exact_reference):
     """The ramp changes the run; the weight average leaves the iterates (and losses) as they
     were and changes only the weights the member ends with."""
@@ -198,6 +211,21 @@ def test_warmup_and_weight_average_act(sphere_m, exact_reference):
     last = dict(plain.field.named_parameters())
     ended = dict(averaged.field.named_parameters())
     assert any(not torch.equal(last[name], ended[name]) for name in last)
+
+
+def test_freeze_mlp_trains_the_grid_only(sphere_m, exact_reference):
+    """freeze_mlp: the MLP's weights come out as M's, the grid's moved, the AD normals still
+    improve; a module without grid_parameters() is refused with a usage error."""
+    result = finetune(sphere_m, FinetuneConfig(sigmas=(3e-2,), steps=30, freeze_mlp=True, **FAST),
+                      reference=exact_reference)
+    for mine, theirs in zip(result.field.mlp_parameters(), sphere_m.mlp_parameters(), strict=True):
+        assert torch.equal(mine, theirs)
+    assert any(not torch.equal(mine, theirs)
+               for mine, theirs in zip(result.field.grid_parameters(), sphere_m.grid_parameters(), strict=True))
+    assert result.error < result.pre_error
+    plain = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 1))
+    with pytest.raises(HnfUsageError, match="grid_parameters"):
+        finetune(plain, FinetuneConfig(freeze_mlp=True, **FAST), reference=exact_reference)
 
 
 def test_ensemble_keeps_the_sensible_sigma(sphere_m, exact_reference):
@@ -274,7 +302,7 @@ def test_finetune_pool_mix_and_targets(sphere_m):
     dict(judge_sigma=0.0), dict(eval_every=0), dict(steps=2.5), dict(lr_final=0.0), dict(lr_final=float("nan")),
     dict(sigmas=(2.0,)), dict(fresh_consistency=-0.1), dict(fresh_consistency=float("inf")),
     dict(surface_weight=-1.0), dict(surface_weight=float("nan")), dict(warmup=-1), dict(warmup=2.5),
-    dict(weight_average=1.0), dict(weight_average=-0.1),
+    dict(weight_average=1.0), dict(weight_average=-0.1), dict(freeze_mlp=1), dict(freeze_mlp="yes"),
 ])
 def test_bad_finetune_config(overrides):
     with pytest.raises(HnfUsageError):
