@@ -39,6 +39,19 @@ def test_finetune_writes_child_checkpoint(tmp_path, capsys, parent):
     assert child.training["kind"] == "finetune" and child.training["config"]["steps"] == 3
     assert child.training["value"] in (0.01, 0.02)
     assert child.center == load_checkpoint(parent).center
+    config = child.training["config"]  # the defaults that hold the surface are recorded
+    assert config["surface_weight"] == 10.0 and config["warmup"] == 100 and config["weight_average"] == 0.99
+
+
+def test_finetune_paper_loss_and_grid_only_options(tmp_path, capsys, parent):
+    out = tmp_path / "paper.ckpt"
+    code, stdout, err = run_cli(["finetune", parent, "-o", out, *FAST_TUNE, "--lambda", "1", "--surface-weight", "0",
+                                 "--warmup", "0", "--weight-average", "0", "--freeze-mlp", "--no-compile", "--json"],
+                                capsys)
+    assert code == 0, err
+    config = load_checkpoint(out).training["config"]
+    assert (config["lam"], config["surface_weight"], config["warmup"], config["weight_average"],
+            config["freeze_mlp"]) == (1.0, 0.0, 0, 0.0, True)
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -51,6 +64,9 @@ def test_finetune_writes_child_checkpoint(tmp_path, capsys, parent):
     (["--lr-final", "0"], "--lr-final"),
     (["--fresh-consistency", "-1"], "--fresh-consistency"),
     (["--save-every", "-1"], "--save-every"),
+    (["--surface-weight", "-1"], "--surface-weight"),
+    (["--warmup", "-5"], "--warmup"),
+    (["--weight-average", "1"], "--weight-average"),
 ])
 def test_finetune_bad_options(tmp_path, capsys, parent, args, needle):
     out = tmp_path / "t.ckpt"

@@ -39,7 +39,7 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
                    target: str = "polyfit", hs: tuple[float, ...] = (2 / 128,), steps: int | None = None,
                    lr: float = 2e-3, warmup: int | None = None, weight_average: float | None = None,
                    lr_final: float | None = None, fresh_consistency: float = 0.0, lam: float | None = None,
-                   surface_weight: float | None = None,
+                   surface_weight: float | None = None, freeze_mlp: bool = False,
                    batch: int = 4096, pool_size: int = 2**18, k: int = 64, sampler: str = "shared",
                    mesh: Path | None = None, eval_points: int = 8192, plot: Path | None = None,
                    resume: bool = False, save_every: int = 100, seed: int = 0, device: str = "cpu",
@@ -72,8 +72,8 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
         ("steps", steps), ("warmup", warmup), ("weight_average", weight_average), ("lam", lam),
         ("surface_weight", surface_weight))}
     config = FinetuneConfig(sigmas=given, target=target, hs=hs, lr=lr, lr_final=lr_final,
-                            fresh_consistency=fresh_consistency, batch=batch, pool_size=pool_size, k=k,
-                            sampler=sampler, seed=seed, **given_or_default).validated()
+                            fresh_consistency=fresh_consistency, freeze_mlp=freeze_mlp, batch=batch,
+                            pool_size=pool_size, k=k, sampler=sampler, seed=seed, **given_or_default).validated()
     check_output_path(output, force)
     if plot is not None:
         check_output_path(plot, force)
