@@ -96,14 +96,18 @@ def test_fd_eikonal_matches_eikonal_on_a_smooth_field_and_trains():
         fd_eikonal_loss(smooth, points, 0.0)
 
 
-def test_gradient_matching_terms_on_known_inputs():
-    # F(x) = a . x + b has value a . x + b and gradient a everywhere
+def _linear_case() -> tuple[nn.Linear, torch.Tensor, torch.Tensor]:
+    """F(x) = a . x + b (value a . x + b, gradient a = (1, 2, 3) everywhere), two points and
+    target values with value errors 0 and 1."""
     linear = nn.Linear(3, 1)
     with torch.no_grad():
         linear.weight.copy_(torch.tensor([[1.0, 2.0, 3.0]]))
         linear.bias.fill_(0.5)
-    points = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    values = torch.tensor([0.5, 0.5])  # errors 0 and 1
+    return linear, torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]), torch.tensor([0.5, 0.5])
+
+
+def test_gradient_matching_terms_on_known_inputs():
+    linear, points, values = _linear_case()
     grads = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 5.0]])  # squared errors 0 and 4
     total, value_term, gradient_term = gradient_matching_loss(linear, points, values, grads, lam=0.25)
     value_term, gradient_term = value_term.detach(), gradient_term.detach()
@@ -117,12 +121,7 @@ def test_gradient_matching_terms_on_known_inputs():
 
 def test_gradient_matching_value_weights():
     """Per-point weights scale each point's value residual: mean(w * |F - M|^2)."""
-    linear = nn.Linear(3, 1)
-    with torch.no_grad():
-        linear.weight.copy_(torch.tensor([[1.0, 2.0, 3.0]]))
-        linear.bias.fill_(0.5)
-    points = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    values = torch.tensor([0.5, 0.5])  # errors 0 and 1
+    linear, points, values = _linear_case()
     grads = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]])
     _, value_term, _ = gradient_matching_loss(linear, points, values, grads, lam=0.25,
                                               value_weights=torch.tensor([5.0, 3.0]))

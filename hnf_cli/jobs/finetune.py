@@ -13,6 +13,7 @@ from hnf_cli.jobs.common import (
     Reporter,
     check_seed,
     compile_wanted,
+    evaluations_per_point,
     finish_resume_state,
     load_truth,
     resolve_device,
@@ -131,5 +132,5 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
 
 def _target_evaluations(config: Any) -> int:
     """Field evaluations of the members' targets (the job's bulk of gradient-free evaluations)."""
-    per_point = config.k if config.target == "polyfit" else 6
+    per_point = evaluations_per_point("polyfit" if config.target == "polyfit" else "fd", k=config.k)
     return len(config.members) * config.pool_size * per_point
