@@ -53,12 +53,12 @@ def test_dense_level_reproduces_trilinear_interpolation():
 def test_hash_indices_follow_the_formula():
     table_size = 2**19
     corner = torch.tensor([[0, 0, 0], [5, 7, 11], [2047, 1999, 1024], [123, 0, 2048]])
-    index = corner_indices(corner, 2048, table_size)
+    index = corner_indices(corner.T, 2048, table_size)  # axis-major in, (8, N) out
     for row, (x, y, z) in enumerate(corner.tolist()):
         for c in range(8):
             bx, by, bz = c & 1, (c >> 1) & 1, (c >> 2) & 1
             h = ((x + bx) * HASH_PRIMES[0]) ^ ((y + by) * HASH_PRIMES[1]) ^ ((z + bz) * HASH_PRIMES[2])
-            assert index[row, c].item() == (h % 2**32) % table_size
+            assert index[c, row].item() == (h % 2**32) % table_size
 
 
 @pytest.mark.parametrize("arch", ARCHITECTURES)

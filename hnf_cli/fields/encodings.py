@@ -77,7 +77,7 @@ class ScatterRows(torch.autograd.Function):
 
 
 def grid_corners(coords: torch.Tensor, resolution: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Lower corner and fractional position of points in a grid of ``resolution`` cells.
+    """Lower corner and fractional position of points in a grid of ``resolution`` cells, axis-major.
 
     Parameters
     ----------
@@ -86,58 +86,65 @@ def grid_corners(coords: torch.Tensor, resolution: int) -> tuple[torch.Tensor, t
 
     Returns
     -------
-    corner : (N, d) int32 lower vertex, clamped to 0..resolution-1.
-    frac : (N, d) float offset from that vertex in cell units.
+    corner : (d, N) int32 lower vertex, clamped to 0..resolution-1.
+    frac : (d, N) float offset from that vertex in cell units.
+
+    Axis-major (one contiguous row of N per axis), as are the (2^d, N) corner indices and
+    weights built from them: every elementwise op then runs over N contiguous values. With
+    the points along the last axis of width 2^d the same ops took 2.5x as long per level
+    (eager, one thread, 2^14 points: 3.19 ms against 1.27 ms for a whole hashed level).
     """
-    pos = (coords + 1.0) * (0.5 * resolution)
+    pos = (coords.T + 1.0) * (0.5 * resolution)
     corner = torch.floor(pos).clamp_(0, resolution - 1)
     return corner.to(INDEX_DTYPE), pos - corner
 
 
-def combine_axes(parts: torch.Tensor, op: str) -> torch.Tensor:
+def combine_axes(parts: list[torch.Tensor], op: str) -> torch.Tensor:
     """Combine per-axis values of the 2 corner choices into all 2^d corners.
 
-    ``parts`` is (N, d, 2); the result is (N, 2^d) with corner c taking
-    ``parts[:, i, bit_i(c)]`` on each axis i, combined with ``+``, ``^`` or ``*``.
-    Axis 0 is the fastest-varying bit, so corner c = sum_i bit_i * 2^i.
+    ``parts`` holds d tensors (2, N), one per axis (row 0: the lower corner's value, row 1:
+    the upper's); the result is (2^d, N) with corner c taking ``parts[i][bit_i(c)]`` on each
+    axis i, combined with ``+``, ``^`` or ``*``. Axis 0 is the fastest-varying bit, so
+    corner c = sum_i bit_i * 2^i.
     """
-    n, d, _ = parts.shape
-    out = parts[:, d - 1]
+    d = len(parts)
+    out = parts[d - 1]
     for axis in range(d - 2, -1, -1):
-        a = out.unsqueeze(-1)
-        b = parts[:, axis].reshape(n, *([1] * (out.dim() - 1)), 2)
+        a = out.unsqueeze(-2)  # (2, ..., 2, 1, N): the axes combined so far, slower bits first
+        b = parts[axis]
         if op == "+":
             out = a + b
         elif op == "^":
             out = a ^ b
         else:
             out = a * b
-    return out.reshape(n, 2**d)
+    return out.reshape(2**d, -1)
 
 
 def corner_indices(corner: torch.Tensor, resolution: int, table_size: int | None) -> torch.Tensor:
-    """Row indices of the 2^d corners of each point's cell.
+    """Row indices (2^d, N) of the 2^d corners of each point's cell; ``corner`` is (d, N).
 
     Dense (``table_size`` None): ``x + (N+1) y + (N+1)^2 z``. Hashed: XOR over axes of
     ``coord_i * pi_i``, modulo the table size (a power of two); wrapping int32 products
     followed by ``& (T-1)`` reproduce Instant NGP's uint32 arithmetic.
     """
-    d = corner.shape[-1]
+    d = corner.shape[0]
     if table_size is None:
         strides = [(resolution + 1) ** i for i in range(d)]
     else:
         strides = [_as_int32(p) for p in HASH_PRIMES[:d]]
-    stride = torch.tensor(strides, dtype=corner.dtype, device=corner.device)
-    low = corner * stride
-    parts = torch.stack([low, low + stride], dim=-1)  # (N, d, 2)
+    parts = []
+    for axis, stride in enumerate(strides):
+        low = corner[axis] * stride
+        parts.append(torch.stack([low, low + stride]))
     if table_size is None:
         return combine_axes(parts, "+")
     return combine_axes(parts, "^") & (table_size - 1)
 
 
 def corner_weights(frac: torch.Tensor) -> torch.Tensor:
-    """Multilinear interpolation weights (N, 2^d) of the corners, in corner order."""
-    return combine_axes(torch.stack([1.0 - frac, frac], dim=-1), "*")
+    """Multilinear interpolation weights (2^d, N) of the corners, in corner order; ``frac`` (d, N)."""
+    return combine_axes([torch.stack([1.0 - row, row]) for row in frac], "*")
 
 
 def interpolate_grid(table: torch.Tensor, coords: torch.Tensor, resolution: int,
@@ -150,55 +157,64 @@ def interpolate_grid(table: torch.Tensor, coords: torch.Tensor, resolution: int,
     index = corner_indices(corner, resolution, table_size)
     weights = corner_weights(frac).to(table.dtype)
     # int64 for the lookup: index_add_ with int32 indices measured 4.5x slower on CPU
-    feats = GatherRows.apply(table, index.long())  # (N, 2^d, F)
+    feats = GatherRows.apply(table, index.long())  # (2^d, N, F)
     if torch.compiler.is_compiling():
         return weighted_corner_sum(weights, feats)
-    return torch.bmm(weights.unsqueeze(1), feats).squeeze(1)
+    return (weights.unsqueeze(-1) * feats).sum(0)
 
 
 def corner_value_and_slopes(feats: torch.Tensor, frac: torch.Tensor, resolution: int) -> torch.Tensor:
     """Multilinear interpolation of a cell's corner features and its derivative along each axis.
 
-    feats : (N, 2^d, F) corner features in corner order (:func:`combine_axes`); frac : (N, d)
-    offsets in the cell. Returns (N, d + 1, F): row 0 the interpolated features, row 1 + i their
+    feats : (2^d, N, F) corner features in corner order (:func:`combine_axes`); frac : (d, N)
+    offsets in the cell (:func:`grid_corners`). Returns (N, d + 1, F): row 0 the interpolated features, row 1 + i their
     derivative with respect to x_i (``d t_i / d x_i = resolution / 2``).
 
     The 2^d weights are never formed: the corners are reduced axis by axis (axis 0 first),
     each step ``lerp = S0 + t (S1 - S0)`` for every row carried so far and, for the new
     axis, the derivative row ``resolution / 2 (S1 - S0)`` of the value row. That is ~5
     elementwise ops per axis instead of (d + 1) products of 2^d weights and a batched
-    product (profiled: those made up most of an eikonal step).
+    product (profiled: those made up most of an eikonal step). The corners are carried as a
+    list of (N, F) tensors, not stacked: under ``torch.compile`` the whole reduction is then
+    one pointwise kernel per level (measured 3.4x faster, one level of the default grid at
+    2^16 points, one thread, than the same steps on stacked tensors joined by ``cat``).
     """
-    n, _, f = feats.shape
-    d = frac.shape[-1]
-    rows = feats.reshape(n, 1, *([2] * d), f)
     slope = 0.5 * resolution
-    for axis in range(d):  # axis 0 is the last of the 2-wide dimensions
-        low, high = rows.select(-2, 0), rows.select(-2, 1)
-        diff = high - low
-        t = frac[:, axis].to(feats.dtype).reshape(n, *([1] * (diff.dim() - 1)))
-        rows = torch.cat([low + t * diff, slope * diff[:, :1]], dim=1)
-    return rows.reshape(n, d + 1, f)
+    rows = [list(feats.unbind(0))]  # rows[0]: the value's corners; rows[1 + i]: d/dx_i's
+    for axis in range(frac.shape[0]):  # corner c = sum_i bit_i 2^i: axis 0 pairs (2j, 2j + 1)
+        t = frac[axis].unsqueeze(-1).to(feats.dtype)
+        reduced = []
+        for r, corners in enumerate(rows):
+            diffs = [corners[2 * j + 1] - corners[2 * j] for j in range(len(corners) // 2)]
+            reduced.append([corners[2 * j] + t * diff for j, diff in enumerate(diffs)])
+            if r == 0:
+                new_row = [slope * diff for diff in diffs]
+        rows = reduced + [new_row]
+    return torch.stack([corners[0] for corners in rows], dim=1)
 
 
 def corner_value_and_slopes_transpose(grad: torch.Tensor, frac: torch.Tensor, resolution: int) -> torch.Tensor:
     """The transpose of :func:`corner_value_and_slopes` (linear in the features): the gradient
-    (N, d + 1, F) of its output mapped back to the corners, (N, 2^d, F)."""
-    n, r, f = grad.shape
-    d = r - 1
+    (N, d + 1, F) of its output mapped back to the corners, (2^d, N, F); ``frac`` (d, N)."""
+    d = grad.shape[1] - 1
     slope = 0.5 * resolution
-    rows = grad
+    rows = [[row] for row in grad.unbind(1)]  # the adjoints of the rows after the last axis
     for axis in range(d - 1, -1, -1):
-        k = rows.shape[1] - 1
-        carried, new = rows[:, :k], rows[:, k:]  # the rows that were lerped, the derivative row
-        t = frac[:, axis].to(grad.dtype).reshape(n, *([1] * (carried.dim() - 1)))
-        high = t * carried
-        low = carried - high
-        edge = slope * new
-        low = torch.cat([low[:, :1] - edge, low[:, 1:]], dim=1)
-        high = torch.cat([high[:, :1] + edge, high[:, 1:]], dim=1)
-        rows = torch.stack([low, high], dim=-2)
-    return rows.reshape(n, 2**d, f)
+        t = frac[axis].unsqueeze(-1).to(grad.dtype)
+        *carried, new = rows  # the rows that were lerped along this axis, its derivative row
+        spread = []
+        for r, adjoints in enumerate(carried):
+            corners = []
+            for j, adjoint in enumerate(adjoints):
+                high = t * adjoint
+                low = adjoint - high
+                if r == 0:  # the value row also fed the new derivative row
+                    edge = slope * new[j]
+                    low, high = low - edge, high + edge
+                corners += [low, high]
+            spread.append(corners)
+        rows = spread
+    return torch.stack(rows[0])
 
 
 class GridValueAndSlopes(torch.autograd.Function):
@@ -240,7 +256,7 @@ class GridValueAndSlopes(torch.autograd.Function):
         for level, rows in enumerate(ctx.rows):
             index, frac = saved[2 * level], saved[2 * level + 1]
             part = grad[..., level * features:(level + 1) * features]
-            per_corner = corner_value_and_slopes_transpose(part, frac, ctx.resolutions[level])  # (N, 2^d, F)
+            per_corner = corner_value_and_slopes_transpose(part, frac, ctx.resolutions[level])  # (2^d, N, F)
             if compiling:
                 grads.append(grad.new_zeros(rows, features).index_add(0, index.reshape(-1),
                                                                        per_corner.reshape(-1, features)))
@@ -289,19 +305,19 @@ def interpolate_grid_with_gradient(table: torch.Tensor, coords: torch.Tensor, re
 
 
 def weighted_corner_sum(weights: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
-    """``sum_c weights[:, c] * feats[:, c]`` written out corner by corner: (N, 2^d), (N, 2^d, F) -> (N, F).
+    """``sum_c weights[c] * feats[c]`` written out corner by corner: (2^d, N), (2^d, N, F) -> (N, F).
 
-    Used under ``torch.compile`` instead of ``bmm``. Inductor turns a reduction over the
-    2^d corners into a loop nest (points, features, corners) whose feature loop (F = 2)
-    is shorter than one SIMD vector; its parallel-depth heuristic then counts that loop as
-    zero steps and puts the OpenMP region inside the per-point loop, on the 8-corner
-    reduction: one fork/join per point and level. With one thread that costs nothing, with
-    two it made the compiled field 6x slower than eager (2^14 points: 397 ms vs 60 ms).
-    Written out, the sum is a pointwise kernel parallelised over the points.
+    Used under ``torch.compile``. Inductor turns a reduction over the 2^d corners into a loop
+    nest (points, features, corners) whose feature loop (F = 2) is shorter than one SIMD
+    vector; its parallel-depth heuristic then counts that loop as zero steps and puts the
+    OpenMP region inside the per-point loop, on the 8-corner reduction: one fork/join per
+    point and level. With one thread that costs nothing, with two it made the compiled field
+    6x slower than eager (2^14 points: 397 ms vs 60 ms). Written out, the sum is a pointwise
+    kernel parallelised over the points.
     """
-    out = weights[:, 0:1] * feats[:, 0]
-    for c in range(1, weights.shape[1]):
-        out = out + weights[:, c:c + 1] * feats[:, c]
+    out = weights[0].unsqueeze(-1) * feats[0]
+    for c in range(1, weights.shape[0]):
+        out = out + weights[c].unsqueeze(-1) * feats[c]
     return out
 
 

@@ -37,12 +37,19 @@ class HybridField(nn.Module):
         return out.squeeze(-1) if self.config.out_dim == 1 else out
 
     def value_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Values and spatial gradients, computed forward (no autograd through the points).
+        """Values and spatial gradients in closed form (no autograd through the points).
 
-        The encoding's Jacobian comes in closed form (``encoding.value_and_slopes``), and the
-        MLP carries it forward layer by layer (``J <- W J``, zeroed where a ReLU is off), so
-        the result equals ``torch.autograd.grad`` to float32 rounding, and a loss on the
-        gradient needs only a first-order backward.
+        The encoding's Jacobian comes in closed form (``encoding.value_and_slopes``); the MLP's
+        is taken in reverse for a scalar field (the output's derivative with respect to the
+        features, ``g <- g W`` layer by layer from the output, zeroed where a ReLU is off, then
+        contracted with the encoding's Jacobian) and carried forward for a vector field
+        (``J <- W J``). Both are ordinary differentiable ops, so the result equals
+        ``torch.autograd.grad`` to float32 rounding, and a loss on the gradient needs only a
+        first-order backward (which ``torch.compile`` can take).
+
+        Reverse for a scalar field because its products have N rows, forward mode's N * m:
+        measured on the default ngp field, 2^16 points, one thread, the MLP part took 0.078 s
+        reverse against 0.24 s forward (eager), 0.036 s against 0.17 s (compiled).
 
         points : (N, m) in [-1, 1]^m. Returns values (N,) and gradients (N, m) for a scalar
         field, else (N, out_dim) and (N, out_dim, m).
@@ -60,11 +67,38 @@ class HybridField(nn.Module):
         stacked = getattr(self.encoding, "value_and_slopes", None)
         if stacked is not None:
             h = stacked(points)  # (N, m + 1, C)
-            z, grad = h[:, 0], h[:, 1:]
+            z, slopes = h[:, 0], h[:, 1:]
         else:  # an encoding with only forward_with_gradient (tcnn layout)
-            z, grad = self.encoding.forward_with_gradient(points)
-        # the value goes through each layer as in forward (same rounding), the derivatives as
-        # one GEMM over N * m rows
+            z, slopes = self.encoding.forward_with_gradient(points)
+        if self.config.out_dim != 1:
+            return self._forward_mode(z, slopes)
+        # the value goes through each layer as in forward (same rounding); each layer's local
+        # derivative is kept for the reverse sweep: a Linear's weight, an activation's slope
+        weights: list[torch.Tensor | None] = []
+        slopes_of_units: list[torch.Tensor | None] = []
+        for layer in self.mlp:
+            if isinstance(layer, nn.Linear):
+                weights.append(layer.weight)
+                slopes_of_units.append(None)
+                z = layer(z)
+            else:
+                # a tcnn activation has its derivative; a ReLU passes where the unit is on
+                slope = layer.derivative(z) if hasattr(layer, "derivative") else z > 0
+                weights.append(None)
+                slopes_of_units.append(slope)
+                z = layer(z) if hasattr(layer, "derivative") else z * slope
+        adjoint: torch.Tensor | None = None  # d value / d (the current layer's output), (N, width)
+        for weight, slope in zip(reversed(weights), reversed(slopes_of_units)):
+            if weight is not None:  # (out, in); the output layer's (1, in) row starts the sweep
+                adjoint = weight.expand(z.shape[0], -1) if adjoint is None else adjoint @ weight
+            else:
+                adjoint = slope.to(z.dtype) if adjoint is None else adjoint * slope
+        grad = (slopes * adjoint.unsqueeze(1)).sum(-1)  # (N, m, C) . (N, C)
+        return z.squeeze(-1), grad
+
+    def _forward_mode(self, z: torch.Tensor, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The MLP's values and Jacobian carried forward from the features ``z`` (N, C) and
+        their derivatives ``grad`` (N, m, C): (N, out_dim), (N, out_dim, m)."""
         for layer in self.mlp:
             if isinstance(layer, nn.Linear):
                 z = layer(z)
@@ -76,8 +110,6 @@ class HybridField(nn.Module):
                 on = z > 0
                 z = z * on
                 grad = grad * on.unsqueeze(1)
-        if self.config.out_dim == 1:
-            return z.squeeze(-1), grad.squeeze(-1)
         return z, grad.transpose(1, 2)
 
     def grid_parameters(self) -> list[nn.Parameter]:
