@@ -16,7 +16,11 @@ and the median of per-round ratios (reference / hnf):
 - hnf's compiled forward against a gather floor: the same 16 levels x 8 corners, random
   8-byte rows of a 2^19-row table per level, nothing else;
 - GAD (k samples per query): today's eager GAD (autograd per sample) against GAD through
-  ``value_and_gradient``, eager and compiled, with the largest difference of the results.
+  ``value_and_gradient``, eager and compiled, with the largest difference of the results;
+- before / after: the eager forward and GAD with the encoding as it was at ``--before``
+  (default 8da42b7, before the axis-major corners and the MLP's reverse sweep; its
+  ``encodings.py`` is read with ``git show`` and run on the same tables and MLP), so that
+  the issue's "today's GAD" is timed in the same process as the new one.
 
 Run with ``OMP_NUM_THREADS=1`` (the Makefile target sets it); writes ``<out>.json`` /
 ``<out>.md`` with the load average at start and end.
@@ -27,8 +31,10 @@ Run with ``OMP_NUM_THREADS=1`` (the Makefile target sets it); writes ``<out>.jso
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import statistics
+import subprocess
 import sys
 import time
 import warnings
@@ -108,6 +114,34 @@ class BatchedHashField(nn.Module):
         return self
 
 
+class EncodingAt(nn.Module):
+    """The field's forward with the interpolation of another commit's ``encodings.py`` (same
+    tables, same MLP): the "before" of a before/after row. None where git cannot show it."""
+
+    def __init__(self, field: HybridField, module):
+        super().__init__()
+        self.field, self.old = field, module
+
+    @staticmethod
+    def load(field: HybridField, commit: str) -> EncodingAt | None:
+        root = Path(__file__).resolve().parent.parent
+        try:
+            source = subprocess.run(["git", "-C", str(root), "show", f"{commit}:hnf_cli/fields/encodings.py"],
+                                    capture_output=True, text=True, check=True, timeout=60).stdout
+        except (OSError, subprocess.SubprocessError):
+            return None
+        spec = importlib.util.spec_from_loader(f"encodings_at_{commit}", loader=None)
+        module = importlib.util.module_from_spec(spec)
+        exec(compile(source, f"{commit}:encodings.py", "exec"), module.__dict__)  # noqa: S102 - this repo's own history
+        return EncodingAt(field, module)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        grid = self.field.encoding
+        feats = [self.old.interpolate_grid(table, points, res, size)
+                 for table, res, size in zip(grid.tables, grid.resolutions, grid.table_sizes)]
+        return self.field.mlp(torch.cat(feats, dim=-1)).squeeze(-1)
+
+
 def _once(fn) -> float:
     start = time.perf_counter()
     fn()
@@ -178,6 +212,7 @@ def main() -> None:
     parser.add_argument("--gad-queries", type=int, default=1024)
     parser.add_argument("--gad-k", type=int, default=64)
     parser.add_argument("--out", type=Path, default=RESULTS / "gradients")
+    parser.add_argument("--before", default="8da42b7", help="commit whose encoding the before/after rows time")
     parser.add_argument("--quick", action="store_true", help="label as a smoke run")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
@@ -245,6 +280,15 @@ def main() -> None:
     diffs = {"eager": float((gad(field_m)() - base).abs().max()), "compiled": float((gad(frozen)() - base).abs().max())}
     row("GAD: before (autograd) vs value_and_gradient eager", today, gad(field_m))
     row("GAD: before (autograd) vs value_and_gradient compiled", today, gad(frozen))
+    before = EncodingAt.load(field_m, args.before)
+    if before is not None:
+        with torch.no_grad():
+            diffs["before_forward"] = float((before(x) - field_m(x)).abs().max())
+            row(f"before/after: eager forward, encoding at {args.before} vs now", lambda: before(x), lambda: field_m(x))
+        at_issue = gad(lambda p: before(p))
+        diffs["before_gad"] = float((at_issue() - base).abs().max())
+        row(f"before/after: GAD at {args.before} (autograd) vs now, eager", at_issue, gad(field_m))
+        row(f"before/after: GAD at {args.before} (autograd) vs now, compiled", at_issue, gad(frozen))
 
     meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "torch": torch.__version__, "threads": torch.get_num_threads(),
             "points": n, "repeats": reps, "quick": args.quick, "load_average_start": [round(v, 2) for v in load_start],
@@ -268,7 +312,9 @@ def markdown(result: dict) -> str:
               "(1 = at the floor). GAD: "
               f"{meta['gad_queries']} queries x k = {meta['gad_k']}; largest difference to autograd's result "
               f"{meta['gad_max_abs_diff']['eager']:.1e} (eager), "
-              f"{meta['gad_max_abs_diff']['compiled']:.1e} (compiled)."]
+              f"{meta['gad_max_abs_diff']['compiled']:.1e} (compiled)"
+              + (f"; before/after: forward {meta['gad_max_abs_diff']['before_forward']:.1e}, GAD "
+                 f"{meta['gad_max_abs_diff']['before_gad']:.1e}." if "before_gad" in meta["gad_max_abs_diff"] else ".")]
     return "\n".join(lines)
 
 

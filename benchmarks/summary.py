@@ -289,6 +289,8 @@ GRADIENT_TARGETS = (
     ("GAD >= 3x faster than the eager GAD before (autograd per sample), equal results",
      ("GAD: before (autograd) vs value_and_gradient eager", "GAD: before (autograd) vs value_and_gradient compiled"),
      3.0),
+    ("GAD >= 3x faster than the issue's eager GAD (autograd through the encoding of --before)",
+     ("before/after: GAD at",), 3.0),
 )
 
 
@@ -300,7 +302,9 @@ def gradient_rows(data: dict | None) -> list[dict]:
     load = f"load average {meta['load_average_start'][0]} at start"
     out = []
     for target, names, threshold in GRADIENT_TARGETS:
-        parts = [(n, found[n]) for n in names if n in found]
+        # a name ending in "at" is a prefix (the before/after rows carry the commit)
+        parts = [(n, r) for n, r in found.items() if n in names or any(
+            p.endswith(" at") and n.startswith(p) for p in names)]
         if not parts:
             out.append(_row(target, NOT_RUN, NOT_RUN, "gradients.json"))
             continue

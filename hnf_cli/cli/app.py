@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point: Typer usage errors become one line and exit code 2."""
     from typer.main import get_command
 
+    from hnf_cli.io.allocator import keep_freed_memory
+
+    keep_freed_memory()  # chunked jobs reuse their freed blocks instead of faulting in new pages
     command = get_command(app)
     try:
         with sigterm_as_exception():  # SIGTERM cleans up like Ctrl-C (exit 143), not a hard kill

@@ -23,8 +23,11 @@ def _run_block(fn: Callable[..., Any], run_id: str, job: Any, start: int, points
     import torch
     from distributed import get_worker
 
+    from hnf_cli.io.allocator import keep_freed_memory
+
     worker = get_worker()
     torch.set_num_threads(max(1, int(worker.state.nthreads)))
+    keep_freed_memory()  # as the hnf command does: chunks reuse freed blocks (once per worker process)
     worker.log_event(BLOCK_EVENT, {"run": run_id, "start": int(start), "worker": worker.address})
     result = fn(job, start, points)
     result.host = worker.address

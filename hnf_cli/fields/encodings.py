@@ -5,8 +5,10 @@ gradients of gradients (``create_graph=True``) work on CPU and CUDA.
 
 Measured choice (benchmarks/bench_fields.py, 2-core CPU, 2^14 points): one Python loop
 over levels with per-axis index composition beats a single gather across all levels,
-because each level's working set stays in cache; int64 indices, ``tensor[idx]`` gathers
-and a batched ``bmm`` for the weighted corner sum were the fastest variants tried.
+because each level's working set stays in cache; int64 lookup indices and embedding-style
+gathers were the fastest variants tried. Corner indices, weights and gathered features are
+axis-major ((2^d, N), (2^d, N, F)): every elementwise op runs over N contiguous values
+(2.5x faster per level than with the 2^d corners as the last axis, eager).
 """
 
 from __future__ import annotations

@@ -82,17 +82,18 @@ class HybridField(nn.Module):
                 slopes_of_units.append(None)
                 z = layer(z)
             else:
-                # a tcnn activation has its derivative; a ReLU passes where the unit is on
-                slope = layer.derivative(z) if hasattr(layer, "derivative") else z > 0
+                # a tcnn activation has its derivative; a ReLU passes where the unit is on (as
+                # a float mask: products of float and bool tensors take a slow path)
+                slope = layer.derivative(z) if hasattr(layer, "derivative") else (z > 0).to(z.dtype)
                 weights.append(None)
                 slopes_of_units.append(slope)
-                z = layer(z) if hasattr(layer, "derivative") else z * slope
+                z = layer(z)
         adjoint: torch.Tensor | None = None  # d value / d (the current layer's output), (N, width)
         for weight, slope in zip(reversed(weights), reversed(slopes_of_units)):
             if weight is not None:  # (out, in); the output layer's (1, in) row starts the sweep
                 adjoint = weight.expand(z.shape[0], -1) if adjoint is None else adjoint @ weight
             else:
-                adjoint = slope.to(z.dtype) if adjoint is None else adjoint * slope
+                adjoint = slope if adjoint is None else adjoint * slope
         grad = (slopes * adjoint.unsqueeze(1)).sum(-1)  # (N, m, C) . (N, C)
         return z.squeeze(-1), grad
 
