@@ -61,10 +61,11 @@ def train(
     save_every: SaveEveryOpt = 200,
     seed: SeedOpt = 0,
     device: DeviceOpt = "cpu",
-    compile_steps: Annotated[bool, typer.Option("--compile", help="Run the SDF (and FD-eikonal) forward and "
-                                                "backward passes through torch.compile: measured 2.7x faster "
-                                                "steps on a CPU after a one-off ~20 s compilation. Double-"
-                                                "backward terms (--eikonal, --reg-from-step) stay eager.")] = False,
+    compile_steps: Annotated[bool, typer.Option("--compile", help="Run the training steps through "
+                                                "torch.compile, the losses on the gradient (--eikonal, "
+                                                "--reg-from-step) included: after a one-off 20-40 s "
+                                                "compilation, measured 0.9-1.3x eager's speed for plain SDF "
+                                                "steps and 1.5x for eikonal steps (2^14 points, CPU).")] = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,

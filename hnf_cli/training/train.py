@@ -159,8 +159,9 @@ def train_sdf(field: HybridField, pool: SdfPool, config: TrainConfig,
     result is saved.
 
     ``compile_steps`` runs the forward passes through ``torch.compile``
-    (:func:`~hnf_cli.fields.compiled.compile_field`; about 2.7x faster steps on a CPU after
-    a ~20 s compilation), the losses on the gradient (eikonal, gradient matching) included:
+    (:func:`~hnf_cli.fields.compiled.compile_field`; after a 20-40 s compilation, a plain SDF
+    step at 2^14 points measured 0.9-1.3x eager's since the eager encoding became axis-major,
+    an eikonal step 1.5x), the losses on the gradient (eikonal, gradient matching) included:
     they take the closed-form gradient (:func:`~hnf_cli.training.losses.values_and_gradient`)
     and need only a first-order backward.
     """
