@@ -10,7 +10,9 @@ in a 70 s run; with the threshold at its maximum and the heap kept (this module)
 million, 1.6 s and 56 s (SFD_256 19.7 -> 11.2 s, polyfit 10.4 -> 6.6 s, GAD 15.4 -> 11.8 s).
 
 Memory freed stays with the process (up to its peak, which the chunking bounds) instead of
-going back to the system between chunks. Only on Linux with glibc; a user's own
+going back to the system between chunks: ``hnf normals bunny.ckpt --n 65536`` peaked at
+651 MB against 592 MB (``MALLOC_TRIM_THRESHOLD_=131072``, glibc's default value) and took
+30.4 s against 42.8 s (8.2 million page faults there, 0.26 million here). Only on Linux with glibc; a user's own
 ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` win.
 """
 
