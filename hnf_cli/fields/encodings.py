@@ -226,10 +226,11 @@ class GridValueAndSlopes(torch.autograd.Function):
     Autograd through the composed ops of :func:`interpolate_grid_with_gradient` records the
     weight products, the gather and the corner sum of every level; the first-order backward of
     a loss on the gradient then spent most of its time in those records (profiled, default ngp
-    field, 2^14 points, one thread). Here the forward keeps only each level's corner rows and
-    weights, and the backward is, per level, one ``bmm`` (weights^T times the incoming
-    gradient) and one ``index_add_`` into a single zeroed buffer that holds every table's
-    gradient (one fill instead of one per level).
+    field, 2^14 points, one thread). Here the forward keeps only each level's corner indices and
+    offsets, and the backward is, per level, the transposed corner reduction
+    (:func:`corner_value_and_slopes_transpose`) and one ``index_add_`` into a single zeroed
+    buffer that holds every table's gradient (one fill instead of one per level; one buffer per
+    table under ``torch.compile``).
     """
 
     @staticmethod

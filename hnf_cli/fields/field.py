@@ -73,27 +73,21 @@ class HybridField(nn.Module):
         if self.config.out_dim != 1:
             return self._forward_mode(z, slopes)
         # the value goes through each layer as in forward (same rounding); each layer's local
-        # derivative is kept for the reverse sweep: a Linear's weight, an activation's slope
-        weights: list[torch.Tensor | None] = []
-        slopes_of_units: list[torch.Tensor | None] = []
+        # derivative is kept for the reverse sweep: (True, a Linear's weight) or (False, a slope)
+        local: list[tuple[bool, torch.Tensor]] = []
         for layer in self.mlp:
             if isinstance(layer, nn.Linear):
-                weights.append(layer.weight)
-                slopes_of_units.append(None)
+                local.append((True, layer.weight))
                 z = layer(z)
             else:
-                # a tcnn activation has its derivative; a ReLU passes where the unit is on (as
-                # a float mask: products of float and bool tensors take a slow path)
-                slope = layer.derivative(z) if hasattr(layer, "derivative") else (z > 0).to(z.dtype)
-                weights.append(None)
-                slopes_of_units.append(slope)
-                z = layer(z)
+                z, slope = _activation(layer, z)
+                local.append((False, slope))
         adjoint: torch.Tensor | None = None  # d value / d (the current layer's output), (N, width)
-        for weight, slope in zip(reversed(weights), reversed(slopes_of_units)):
-            if weight is not None:  # (out, in); the output layer's (1, in) row starts the sweep
-                adjoint = weight.expand(z.shape[0], -1) if adjoint is None else adjoint @ weight
+        for is_weight, part in reversed(local):
+            if adjoint is None:  # the output layer's (1, in) weight row starts the sweep
+                adjoint = part.expand(z.shape[0], -1) if is_weight else part
             else:
-                adjoint = slope if adjoint is None else adjoint * slope
+                adjoint = adjoint @ part if is_weight else adjoint * part
         grad = (slopes * adjoint.unsqueeze(1)).sum(-1)  # (N, m, C) . (N, C)
         return z.squeeze(-1), grad
 
@@ -104,13 +98,9 @@ class HybridField(nn.Module):
             if isinstance(layer, nn.Linear):
                 z = layer(z)
                 grad = grad @ layer.weight.T  # (N, m, in) @ (in, out)
-            elif hasattr(layer, "derivative"):  # a tcnn activation
-                grad = grad * layer.derivative(z).unsqueeze(1)
-                z = layer(z)
-            else:  # ReLU: a derivative row is zeroed where the unit is off
-                on = z > 0
-                z = z * on
-                grad = grad * on.unsqueeze(1)
+            else:
+                z, slope = _activation(layer, z)
+                grad = grad * slope.unsqueeze(1)
         return z, grad.transpose(1, 2)
 
     def grid_parameters(self) -> list[nn.Parameter]:
@@ -118,6 +108,14 @@ class HybridField(nn.Module):
 
     def mlp_parameters(self) -> list[nn.Parameter]:
         return list(self.mlp.parameters())
+
+
+def _activation(layer: nn.Module, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """An activation layer's output and slope at its input ``z`` (N, width): a tcnn activation's
+    own derivative, or a ReLU's float mask of the units that are on (products of float and
+    bool tensors take a slow path)."""
+    slope = layer.derivative(z) if hasattr(layer, "derivative") else (z > 0).to(z.dtype)
+    return layer(z), slope
 
 
 def field_memory_bytes(config: FieldConfig) -> int:
