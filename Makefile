@@ -154,6 +154,16 @@ bench-sigma: $(RUNS)/torus.ckpt
 	$(BENCH_PY) benchmarks/bench_sigma.py --fields $(SIGMA_FIELDS) --meshes $(MESHES) --torus $(RUNS)/torus.ckpt \
 	  --out $(BENCH_RESULTS)/sigma
 
+## bench-sigma-limits: what field evaluations can tell about the best sigma (issue 16's misses):
+##   coherence of the error along normals, Richardson, per-point bounds, uncertainty ranking,
+##   for the ngp fields in $(SIGMA_FIELDS) and the dense ones in $(SIGMA_FIELDS)/dense
+.PHONY: bench-sigma-limits
+bench-sigma-limits:
+	$(BENCH_PY) benchmarks/bench_sigma_limits.py --fields $(SIGMA_FIELDS) --meshes $(MESHES) --label ngp \
+	  --out $(BENCH_RESULTS)/sigma-limits
+	$(BENCH_PY) benchmarks/bench_sigma_limits.py --fields $(SIGMA_FIELDS)/dense --meshes $(MESHES) --label dense \
+	  --points-seed 11 --selection-seed 5 --out $(BENCH_RESULTS)/sigma-limits
+
 $(RUNS)/torus.ckpt:
 	@mkdir -p $(RUNS)
 	$(BIN)/hnf train --shape torus -o $@ --force

@@ -134,7 +134,9 @@ def test_gradient_matching_value_weights():
 def test_finetune_lowers_loss_and_ad_error_and_keeps_m(sphere_m, exact_reference):
     before = _state(sphere_m)
     calls = []
-    cfg = FinetuneConfig(sigmas=(3e-2,), steps=60, **FAST)
+    # 60 steps: with the default surface weight (100) the angle falls more slowly than the 0.7x
+    # this short run checks; 10 keeps the check about the optimisation, not the default's trade-off
+    cfg = FinetuneConfig(sigmas=(3e-2,), steps=60, surface_weight=10.0, **FAST)
     result = finetune(sphere_m, cfg, reference=exact_reference,
                       progress=lambda i, step, v, g: calls.append((i, step, v, g)))
     _assert_same_state(before, _state(sphere_m))

@@ -40,7 +40,7 @@ def test_finetune_writes_child_checkpoint(tmp_path, capsys, parent):
     assert child.training["value"] in (0.01, 0.02)
     assert child.center == load_checkpoint(parent).center
     config = child.training["config"]  # the defaults that hold the surface are recorded
-    assert config["surface_weight"] == 10.0 and config["warmup"] == 100 and config["weight_average"] == 0.99
+    assert config["surface_weight"] == 100.0 and config["warmup"] == 100 and config["weight_average"] == 0.99
 
 
 def test_finetune_paper_loss_and_grid_only_options(tmp_path, capsys, parent):

@@ -63,7 +63,7 @@ def finetune(
                                                  "docs/commands.md).")] = None,
     surface_weight: Annotated[Optional[float], typer.Option("--surface-weight", help="Extra weight of |F|^2 at "
                                                             "the pool's points on M's surface, which holds the "
-                                                            "surface in place (0: the paper's loss; default 10).")]
+                                                            "surface in place (0: the paper's loss; default 100).")]
     = None,
     freeze_mlp: Annotated[bool, typer.Option("--freeze-mlp", help="Train only the feature grid, the MLP kept as "
                                              "M's (what the image example does).")] = False,

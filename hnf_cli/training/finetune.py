@@ -104,7 +104,7 @@ class FinetuneConfig:
     (None: constant ``lr``, as the paper)."""
     lam: float = 3e-3
     """Weight of the gradient-matching term against the consistency term. The paper
-    used 1, which moved the surface here. Chosen with ``surface_weight`` 10, ``warmup`` 100,
+    used 1, which moved the surface here. Chosen with ``surface_weight`` 10 (since raised to 100), ``warmup`` 100,
     ``weight_average`` 0.99 and 600 steps on the bunny and fandisk fields (ground-truth
     points and Chamfer samples of seed 1; Table 2 reports seed 0): AD angle ratio
     0.30 / 0.28, Chamfer +0.2 / +1.6 %; lambda 1e-2 gave 0.29 / 0.24 at +1.2 / +3.7 %
@@ -149,10 +149,14 @@ class FinetuneConfig:
     step; the member ends as (and its curve judges) the average (0: off, the last
     iterate). Adam's steps leave the AD error wandering by a few tenths of a degree from
     step to step; the average smooths that out."""
-    surface_weight: float = 10.0
+    surface_weight: float = 100.0
     """Extra weight of the value term at the pool's points on M's zero level set: there
     the term is ``(1 + surface_weight) |F|^2``, which holds F's zero level set on M's
-    (0: the paper's loss; a pool passed in by the caller has no such points)."""
+    (0: the paper's loss; a pool passed in by the caller has no such points). 100 since
+    2026-12-17: chosen on the rocker-arm and cheburashka fields (seed-1 points and Chamfer
+    samples; Table 2 reports seed 0), where 10 moved the surface +4.0 / +3.8 % in Chamfer,
+    30 +2.4 / +1.6 % and 100 +1.0 / +0.6 %, at AD angle ratios 0.25 / 0.33, 0.25 / 0.34 and
+    0.28 / 0.39: the surface held, at some cost in angle."""
     freeze_mlp: bool = False
     """Train the grid only, holding M's MLP (a field with ``grid_parameters``/``mlp_parameters``,
     e.g. :class:`~hnf_cli.fields.field.HybridField`). False: every parameter, the paper's."""
