@@ -179,7 +179,7 @@ def test_fresh_consistency_term_runs_and_still_improves(sphere_m, exact_referenc
 def test_surface_weight_holds_the_zero_level_set(sphere_m, exact_reference):
     """A heavier value term at the pool's level-set points keeps F's zero level set nearer
     M's (mean |F| on the true sphere) than the plain loss at the same, large lambda."""
-    base = FinetuneConfig(sigmas=(3e-2,), steps=40, **{**FAST, "lam": 1.0})
+    base = FinetuneConfig(sigmas=(3e-2,), steps=40, surface_weight=0.0, **{**FAST, "lam": 1.0})
     plain = finetune(sphere_m, base, reference=exact_reference)
     held = finetune(sphere_m, replace(base, surface_weight=50.0), reference=exact_reference)
     with torch.no_grad():
