@@ -47,10 +47,15 @@ SHAPES = ("bunny", "cheburashka", "cow", "fandisk", "hand", "homer", "nefertiti"
 FIXED = 0.01
 
 
+FIXED_INDEX = int(np.argmin(abs(LADDER - FIXED)))
+
+
 def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle (deg) between the last-axis vectors of ``a`` and ``b`` (any lengths)."""
-    cos = (a * b).sum(-1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    """:func:`~hnf_cli.evaluation.metrics.angle_errors_deg` of broadcast ``(..., 3)`` arrays: ``(...)``."""
+    from hnf_cli.evaluation.metrics import angle_errors_deg
+
+    a, b = np.broadcast_arrays(a, b)
+    return angle_errors_deg(a.reshape(-1, a.shape[-1]), b.reshape(-1, b.shape[-1])).reshape(a.shape[:-1])
 
 
 def harvest(ckpt_path: Path, mesh: Path, points_seed: int, selection_seed: int, eval_points: int) -> dict:
@@ -73,7 +78,7 @@ def harvest(ckpt_path: Path, mesh: Path, points_seed: int, selection_seed: int, 
     vertices, faces = load_mesh_arrays(mesh)
     in_mesh = selection.double().numpy() / ckpt.scale + np.asarray(ckpt.center)
     fits = [fit(selection, s, selection_seed) for s in LADDER]
-    n_fixed = torch.from_numpy(fits[int(np.argmin(abs(LADDER - FIXED)))][0]).float()
+    n_fixed = torch.from_numpy(fits[FIXED_INDEX][0]).float()
     ray = [[fit(selection + float(t) * n_fixed, s, 100 + i)[0] for s in LADDER] for i, t in enumerate(OFFSETS)]
     selection_truth = ground_truth_at_points(vertices, faces, in_mesh)["normals"]
     return {"truth_normals": truth.normals, "truth_fit": np.stack([fit(truth.points, s, 3)[0] for s in LADDER]),
@@ -98,12 +103,11 @@ def analyse(data: dict) -> dict:
     per_point = _angles(fits, truth[None])  # (L, M)
     reference = data["ray"].sum(0)  # (L, M, 3): the normals along each point's normal, summed
     ray_error = _angles(reference, truth[None]).mean(1)
-    richardson = np.array([_angles(2 * fits[j] - fits[j + 2], truth).mean() for j in range(len(LADDER) - 2)])
+    richardson = _angles(2 * fits[:-2] - fits[2:], truth[None]).mean(1)  # 2 n(sigma) - n(sqrt2 sigma)
     _, near = cKDTree(data["selection"]).query(data["selection"], 16)
     best_near = per_point[:, near].mean(2).argmin(0)
-    fixed = int(np.argmin(abs(LADDER - FIXED)))
-    instability = _angles(fits[fixed - 4], fits[fixed + 4])
-    uncertainty = data["selection_uncertainty"][fixed]
+    instability = _angles(fits[FIXED_INDEX - 4], fits[FIXED_INDEX + 4])
+    uncertainty = data["selection_uncertainty"][FIXED_INDEX]
     selection_best = per_point.mean(1).min()
     return {
         "oracle_sigma": float(LADDER[oracle]), "oracle_deg": float(error[oracle]),
@@ -112,8 +116,8 @@ def analyse(data: dict) -> dict:
         "richardson_ratio": float(richardson.min() / selection_best),
         "per_point_ratio": float(per_point.min(0).mean() / selection_best),
         "knn16_ratio": float(per_point[best_near, np.arange(per_point.shape[1])].mean() / selection_best),
-        "spearman": float(spearmanr(uncertainty, per_point[fixed]).statistic),
-        "spearman_instability": float(spearmanr(uncertainty * instability, per_point[fixed]).statistic),
+        "spearman": float(spearmanr(uncertainty, per_point[FIXED_INDEX]).statistic),
+        "spearman_instability": float(spearmanr(uncertainty * instability, per_point[FIXED_INDEX]).statistic),
     }
 
 
