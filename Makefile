@@ -272,7 +272,8 @@ $(T1)/%.eval.json: $(T1)/%.ckpt
 	  --curvature-h $$ch $(EVAL_OPTS) -o $@.tmp.json --force --quiet > /dev/null; \
 	mv $@.tmp.json $@; mv $@.tmp.md $(T1)/$*.eval.md
 
-## bench-finetune: fine-tuning variants (the defaults, the old defaults, no surface weight) on
+## bench-finetune: fine-tuning variants (the defaults, the old defaults, no surface weight, no
+##   jitter, and sigma 0.007 / k 128 / surface weight 30 without and with it, docs/commands.md) on
 ##   FT_CALIBRATION shapes' pre-trained fields in $(RUNS)/table2-ngp, judged on seed-1 points:
 ##   AD angle ratio, Chamfer, F-score, surface drift (how hnf finetune's defaults were chosen)
 FT_CALIBRATION ?= bunny fandisk
@@ -281,8 +282,11 @@ space := $(empty) $(empty)
 bench-finetune:
 	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/python benchmarks/bench_finetune.py --fields $(RUNS)/table2-ngp \
 	  --meshes $(MESHES) --shapes $(subst $(space),$(comma),$(strip $(FT_CALIBRATION))) --points-seed 1 \
-	  --variant default= --variant old-default=lam:3e-4,surface_weight:0,warmup:0,weight_average:0,steps:400 \
-	  --variant no-surface-weight=surface_weight:0 -o benchmarks/results/finetune-variants.jsonl
+	  --variant default= --variant old-default=lam:3e-4,surface_weight:0,warmup:0,weight_average:0,steps:400,jitter:0 \
+	  --variant no-surface-weight=surface_weight:0 --variant no-jitter=jitter:0 \
+	  --variant sigma7-k128-sw30=sigmas:0.007,k:128,surface_weight:30,jitter:0 \
+	  --variant jitter-sigma7-k128-sw30=sigmas:0.007,k:128,surface_weight:30 \
+	  -o benchmarks/results/finetune-variants.jsonl
 
 ## table2: the paper's Table 2 (effect of fine-tuning) on TABLE2_SHAPES for each of TABLE2_ARCHS:
 ## per shape the pre-trained field, two baselines trained from scratch (eikonal, FD-eikonal,

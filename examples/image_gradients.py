@@ -238,8 +238,8 @@ def main(argv: list[str] | None = None) -> dict:
     ft_config = FinetuneConfig(sigmas=(sigma,), steps=ft_steps, lr=args.finetune_lr, lr_final=args.finetune_lr_final,
                                lam=args.finetune_lam, freeze_mlp=not args.finetune_mlp,
                                # the settings measured in docs/applications.md: no ramp, no weight
-                               # average (hnf finetune's 3D defaults were chosen later, on meshes)
-                               warmup=0, weight_average=0.0,
+                               # average, no jitter (hnf finetune's 3D defaults were chosen later, on meshes)
+                               warmup=0, weight_average=0.0, jitter=0.0,
                                batch=4096 if not args.quick else 1024, seed=args.seed, curve_points=4096,
                                **POLYFIT)
     result = finetune(field, ft_config, reference=reference, pool=pixel_centres(shape),

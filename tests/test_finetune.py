@@ -21,7 +21,7 @@ from hnf_cli.geometry.sdf_samples import shape_pool
 from hnf_cli.geometry.shapes import Sphere, sample_shape_surface
 from hnf_cli.training import finetune as ft
 from hnf_cli.training.data import analytic_normal_error
-from hnf_cli.training.finetune import FinetuneConfig, compute_targets, finetune, finetune_pool
+from hnf_cli.training.finetune import FinetuneConfig, compute_targets, finetune, finetune_pool, jittered_batch
 from hnf_cli.training.losses import eikonal_loss, fd_eikonal_loss, gradient_matching_loss, sdf_mse
 from hnf_cli.training.train import TrainConfig, train_sdf
 
@@ -304,6 +304,7 @@ def test_finetune_pool_mix_and_targets(sphere_m):
     dict(sigmas=(2.0,)), dict(fresh_consistency=-0.1), dict(fresh_consistency=float("inf")),
     dict(surface_weight=-1.0), dict(surface_weight=float("nan")), dict(warmup=-1), dict(warmup=2.5),
     dict(weight_average=1.0), dict(weight_average=-0.1), dict(freeze_mlp=1), dict(freeze_mlp="yes"),
+    dict(jitter=-1e-3), dict(jitter=float("nan")), dict(jitter=0.5), dict(jitter="2e-3"),
 ])
 def test_bad_finetune_config(overrides):
     with pytest.raises(HnfUsageError):
@@ -387,3 +388,19 @@ def test_compiled_evaluations_of_m_change_nothing_but_speed(sphere_m, monkeypatc
     assert sum(calls) >= cfg.pool_size * cfg.k  # at least the targets went through it
     _assert_same_state(_state(plain.field), _state(compiled.field))
     assert compiled.error == plain.error
+
+
+def test_jittered_batch_carries_the_targets_to_the_moved_points():
+    points = torch.rand(512, 3) * 2 - 1
+    points[0] = 1.0  # on the cube's corner: the moved point is clamped back into the cube
+    normal = torch.tensor([0.6, 0.0, 0.8])
+    values = points @ normal - 0.1  # a plane: the first-order step is exact
+    gradients = normal.expand(512, 3)
+    moved, moved_values = jittered_batch(points, values, gradients, 1e-2, torch.Generator().manual_seed(3))
+    assert moved.abs().max() <= 1.0 and not torch.equal(moved, points)
+    torch.testing.assert_close(moved_values, moved @ normal - 0.1)
+    assert 5e-3 < float((moved - points)[1:].std()) < 2e-2
+    again, _ = jittered_batch(points, values, gradients, 1e-2, torch.Generator().manual_seed(3))
+    assert torch.equal(again, moved)  # the generator makes it reproducible
+    same, same_values = jittered_batch(points, values, gradients, 0.0)
+    assert same is points and same_values is values  # 0: the paper's fixed pool

@@ -41,17 +41,19 @@ def test_finetune_writes_child_checkpoint(tmp_path, capsys, parent):
     assert child.center == load_checkpoint(parent).center
     config = child.training["config"]  # the defaults that hold the surface are recorded
     assert config["surface_weight"] == 100.0 and config["warmup"] == 100 and config["weight_average"] == 0.99
+    assert config["jitter"] == 2e-3
 
 
 def test_finetune_paper_loss_and_grid_only_options(tmp_path, capsys, parent):
     out = tmp_path / "paper.ckpt"
     code, stdout, err = run_cli(["finetune", parent, "-o", out, *FAST_TUNE, "--lambda", "1", "--surface-weight", "0",
-                                 "--warmup", "0", "--weight-average", "0", "--freeze-mlp", "--no-compile", "--json"],
+                                 "--warmup", "0", "--weight-average", "0", "--jitter", "0", "--freeze-mlp",
+                                 "--no-compile", "--json"],
                                 capsys)
     assert code == 0, err
     config = load_checkpoint(out).training["config"]
-    assert (config["lam"], config["surface_weight"], config["warmup"], config["weight_average"],
-            config["freeze_mlp"]) == (1.0, 0.0, 0, 0.0, True)
+    assert (config["lam"], config["surface_weight"], config["warmup"], config["weight_average"], config["jitter"],
+            config["freeze_mlp"]) == (1.0, 0.0, 0, 0.0, 0.0, True)
 
 
 @pytest.mark.parametrize("args,needle", [

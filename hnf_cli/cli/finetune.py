@@ -65,6 +65,9 @@ def finetune(
                                                             "the pool's points on M's surface, which holds the "
                                                             "surface in place (0: the paper's loss; default 100).")]
     = None,
+    jitter: Annotated[Optional[float], typer.Option("--jitter", help="Std of a fresh offset of every batch point at "
+                                                    "every step, targets carried to it by a first-order step "
+                                                    "(0: the paper's fixed pool; default 2e-3).")] = None,
     freeze_mlp: Annotated[bool, typer.Option("--freeze-mlp", help="Train only the feature grid, the MLP kept as "
                                              "M's (what the image example does).")] = False,
     batch: Annotated[int, typer.Option("--batch", help="Points per step.")] = 4096,
@@ -106,7 +109,8 @@ def finetune(
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
     result = finetune_field(checkpoint, output, sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
                             lr_final=lr_final, fresh_consistency=fresh_consistency, lam=lam,
-                            surface_weight=surface_weight, warmup=warmup, weight_average=weight_average,
+                            surface_weight=surface_weight, jitter=jitter, warmup=warmup,
+                            weight_average=weight_average,
                             freeze_mlp=freeze_mlp, batch=batch,
                             pool_size=pool_size, k=k, sampler=sampler, mesh=mesh, eval_points=eval_points, plot=plot,
                             resume=resume, save_every=save_every, seed=seed, device=device,

@@ -40,7 +40,7 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
                    target: str = "polyfit", hs: tuple[float, ...] = (2 / 128,), steps: int | None = None,
                    lr: float = 2e-3, warmup: int | None = None, weight_average: float | None = None,
                    lr_final: float | None = None, fresh_consistency: float = 0.0, lam: float | None = None,
-                   surface_weight: float | None = None, freeze_mlp: bool = False,
+                   surface_weight: float | None = None, jitter: float | None = None, freeze_mlp: bool = False,
                    batch: int = 4096, pool_size: int = 2**18, k: int = 64, sampler: str = "shared",
                    mesh: Path | None = None, eval_points: int = 8192, plot: Path | None = None,
                    resume: bool = False, save_every: int = 100, seed: int = 0, device: str = "cpu",
@@ -52,8 +52,8 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     the normalised frame (``"auto"``: the field's own choice for normals, as ``hnf normals --sigma
     auto`` with this job's k and sampler); the best member is kept, judged by AD normal error against ``mesh``
     (else by agreement with M's polynomial-fit normals). ``plot`` writes each member's error
-    against wall time as a PNG. ``steps``, ``warmup``, ``weight_average``, ``lam`` and
-    ``surface_weight`` default (None) to
+    against wall time as a PNG. ``steps``, ``warmup``, ``weight_average``, ``lam``,
+    ``surface_weight`` and ``jitter`` default (None) to
     :class:`~hnf_cli.training.finetune.FinetuneConfig`'s; ``compile_field`` None compiles when the
     targets' field evaluations exceed :data:`~hnf_cli.jobs.common.COMPILE_BREAK_EVEN` and a C++
     compiler works.
@@ -71,7 +71,7 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     defaults = FinetuneConfig()
     given_or_default = {name: getattr(defaults, name) if value is None else value for name, value in (
         ("steps", steps), ("warmup", warmup), ("weight_average", weight_average), ("lam", lam),
-        ("surface_weight", surface_weight))}
+        ("surface_weight", surface_weight), ("jitter", jitter))}
     config = FinetuneConfig(sigmas=given, target=target, hs=hs, lr=lr, lr_final=lr_final,
                             fresh_consistency=fresh_consistency, freeze_mlp=freeze_mlp, batch=batch,
                             pool_size=pool_size, k=k, sampler=sampler, seed=seed, **given_or_default).validated()

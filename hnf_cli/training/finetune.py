@@ -8,8 +8,9 @@ Given the frozen pre-trained field ``M``, each ensemble member ``F`` starts as a
 
 with ``g_hat`` the polynomial-fit (or central-difference) gradient of ``M``; by default the
 value term weighs ``1 + surface_weight`` at the pool's points on M's zero level set, which
-holds F's surface on M's, the learning rate ramps up over ``warmup`` steps and the member
-ends as the exponential average of its weights (``weight_average``).  ``M`` is
+holds F's surface on M's, every batch point is moved by a fresh ``jitter`` offset (its
+targets carried along to first order), the learning rate ramps up over ``warmup`` steps
+and the member ends as the exponential average of its weights (``weight_average``).  ``M`` is
 frozen, so the targets are computed once per member, on a pool of points drawn from M's
 own surface "as in training" (no mesh needed); batches are then drawn from that pool.
 One member is trained per sigma (or FD step h); the best one is kept, judged by the
@@ -66,6 +67,7 @@ __all__ = [
     "finetune",
     "finetune_pool",
     "finetuned_checkpoint",
+    "jittered_batch",
     "plot_accuracy_vs_time",
     "selection_set",
 ]
@@ -157,6 +159,17 @@ class FinetuneConfig:
     samples; Table 2 reports seed 0), where 10 moved the surface +4.0 / +3.8 % in Chamfer,
     30 +2.4 / +1.6 % and 100 +1.0 / +0.6 %, at AD angle ratios 0.25 / 0.33, 0.25 / 0.34 and
     0.28 / 0.39: the surface held, at some cost in angle."""
+    jitter: float = 2e-3
+    """Std (normalised units) of a fresh Gaussian offset added to every batch point at every
+    step, its targets carried by a first-order step from the pool point's (value
+    ``M(x) + g_hat(x) . delta``, gradient ``g_hat(x)``; see :func:`jittered_batch`). The
+    pool's 2^18 points leave the hash grid free between them: without jitter the fine-tuned
+    AD normals are 0.5-1.5 degrees closer to their targets at pool points than at fresh
+    level-set points (``benchmarks/bench_finetune_targets.py``). 0: off, the paper's fixed
+    pool. 2e-3 since 2026-12-18: chosen on the rocker-arm and cheburashka fields (seed-1
+    points and Chamfer samples, Table 2 reports seed 0), AD angle ratio 0.279 -> 0.248 and
+    0.394 -> 0.358, Chamfer +1.0 -> +0.7 % and +0.6 -> +0.4 %; 5e-3 moved the surface more
+    (+1.6 % on cheburashka, ratio 0.405)."""
     freeze_mlp: bool = False
     """Train the grid only, holding M's MLP (a field with ``grid_parameters``/``mlp_parameters``,
     e.g. :class:`~hnf_cli.fields.field.HybridField`). False: every parameter, the paper's."""
@@ -197,6 +210,8 @@ class FinetuneConfig:
         if not (isinstance(self.surface_weight, (int, float)) and math.isfinite(self.surface_weight)
                 and self.surface_weight >= 0):
             raise HnfUsageError(f"--surface-weight must be a number >= 0, got {self.surface_weight!r}")
+        if not (isinstance(self.jitter, (int, float)) and math.isfinite(self.jitter) and 0 <= self.jitter <= 0.1):
+            raise HnfUsageError(f"--jitter must be a number in [0, 0.1], got {self.jitter!r}")
         if not (math.isfinite(self.fresh_consistency) and 0 <= self.fresh_consistency <= 1):
             raise HnfUsageError(f"--fresh-consistency must be in [0, 1], got {self.fresh_consistency!r}")
         if not isinstance(self.freeze_mlp, bool):
@@ -307,8 +322,8 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
     for step in range(first_step, config.steps + 1):
         tick = time.perf_counter()
         idx = torch.randint(len(pool), (config.batch,), generator=generator, device=device)
-        batch = pool[idx]
-        total, v_term, g_term = gradient_matching_loss(trained, batch, values[idx], grads[idx], config.lam,
+        batch, batch_values = jittered_batch(pool[idx], values[idx], grads[idx], config.jitter, generator)
+        total, v_term, g_term = gradient_matching_loss(trained, batch, batch_values, grads[idx], config.lam,
                                                        None if value_weights is None else value_weights[idx])
         if config.fresh_consistency > 0:
             noise = torch.randn(batch.shape, generator=generator, device=device)
@@ -365,6 +380,45 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         seconds_per_step=train_seconds / max(len(totals), 1), curve=curve, value_terms=value_terms,
         gradient_terms=gradient_terms, diverged=diverged, steps_done=len(totals))
     return summary, (None if diverged else model)
+
+
+def jittered_batch(points: torch.Tensor, values: torch.Tensor, gradients: torch.Tensor, std: float,
+                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batch points moved by fresh N(0, std^2 I) offsets, with their value targets.
+
+    The targets are smooth at the scale of their sigma (or FD step), far above ``std``, so
+    the gradient target stays ``g_hat(x)`` and the value target takes one first-order
+    step: ``M(x) + g_hat(x) . delta``.
+
+    Parameters
+    ----------
+    points, values, gradients
+        ``(B, m)`` pool points, ``(B,)`` their value targets, ``(B, m)`` their gradient
+        targets (normalised frame).
+    std
+        Offset std in normalised units (moved points are clamped to the cube [-1, 1]^m);
+        0 returns the inputs unchanged.
+    generator
+        Draws the offsets.
+
+    Returns
+    -------
+    tuple of torch.Tensor
+        ``(B, m)`` points and ``(B,)`` value targets.
+
+    Examples
+    --------
+    >>> import torch
+    >>> x = torch.zeros(4, 3)
+    >>> g = torch.tensor([1.0, 2.0, 3.0]).expand(4, 3)
+    >>> moved, v = jittered_batch(x, torch.zeros(4), g, 1e-3, torch.Generator().manual_seed(0))
+    >>> torch.allclose(v, moved @ torch.tensor([1.0, 2.0, 3.0]))   # exact for a plane
+    True
+    """
+    if std == 0:
+        return points, values
+    moved = (points + std * torch.randn(points.shape, generator=generator, device=points.device)).clamp(-1, 1)
+    return moved, values + (gradients * (moved - points)).sum(-1)
 
 
 def _averaged_copy(model: torch.nn.Module, average: list[torch.Tensor]) -> torch.nn.Module:
