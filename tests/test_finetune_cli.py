@@ -69,6 +69,8 @@ def test_finetune_paper_loss_and_grid_only_options(tmp_path, capsys, parent):
     (["--surface-weight", "-1"], "--surface-weight"),
     (["--warmup", "-5"], "--warmup"),
     (["--weight-average", "1"], "--weight-average"),
+    (["--jitter", "-1e-3"], "--jitter"),
+    (["--jitter", "0.5"], "--jitter"),
 ])
 def test_finetune_bad_options(tmp_path, capsys, parent, args, needle):
     out = tmp_path / "t.ckpt"
