@@ -115,6 +115,7 @@ def test_batch_runs_jobs_in_dependency_order_and_reports_failures(setup, capsys,
     ]))
     code, out, err = run_cli(["batch", jobs, "--scheduler", cluster[0].scheduler_address, "--json", "-q"], capsys)
     assert code == 1, err
+    assert "internal error" not in err and "Traceback" not in err  # typer.Exit(1) passes through (issue 31)
     report = json.loads(out)
     status = {r["line"]: r["status"] for r in report["results"]}
     assert status == {2: "ok", 3: "ok", 4: "failed", 5: "skipped"}

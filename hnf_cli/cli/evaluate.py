@@ -24,6 +24,7 @@ from hnf_cli.cli.options import (
     QuietOpt,
     SamplerOpt,
     SeedOpt,
+    TrustCodeOpt,
     import_source,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
@@ -72,6 +73,7 @@ def evaluate(
     frame: FrameOpt = None,
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
+    trust_file_code: TrustCodeOpt = False,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -84,7 +86,7 @@ def evaluate(
     """
     from hnf_cli.jobs.evaluate import evaluate_checkpoint
 
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
     result = evaluate_checkpoint(checkpoint, mesh, methods=methods, curvature_methods=curvature_methods, sigma=sigma,
                                  gad_sigma=gad_sigma, h=h, sfd_h=sfd_h, curvature_sigma=curvature_sigma,
                                  curvature_h=curvature_h, k=k, sampler=sampler, degree=degree,
@@ -146,6 +148,7 @@ def sweep_sigma(
     frame: FrameOpt = None,
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
+    trust_file_code: TrustCodeOpt = False,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -159,7 +162,7 @@ def sweep_sigma(
     """
     from hnf_cli.jobs.evaluate import sweep_sigma as run_sweep
 
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
     result = run_sweep(checkpoint, mesh, target=target, method=method, k=k, sampler=sampler, degree=degree, fine=fine,
                        eval_points=eval_points, output=output, chunk=chunk, seed=seed, device=device,
                        compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)

@@ -18,6 +18,7 @@ from hnf_cli.cli.options import (
     JsonOpt,
     MemOpt,
     QuietOpt,
+    TrustCodeOpt,
     import_source,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
@@ -31,6 +32,7 @@ def import_(
     frame: FrameOpt = None,
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
+    trust_file_code: TrustCodeOpt = False,
     max_memory: MemOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -43,7 +45,7 @@ def import_(
     """
     from hnf_cli.jobs.interop import import_field
 
-    label, source = import_source(source_file, config, frame, frame_from_mesh, field)
+    label, source = import_source(source_file, config, frame, frame_from_mesh, field, trust_file_code)
     result = import_field(None if field else label, output, source=source, force=force, max_memory_mb=max_memory,
                           reporter=ConsoleReporter(quiet))
     emit_report(result.report, as_json=as_json, title=f"imported {result.report['format']} -> {output}")

@@ -27,6 +27,7 @@ from hnf_cli.cli.options import (
     SchedulerOpt,
     SeedOpt,
     SigmaOpt,
+    TrustCodeOpt,
     WorkersOpt,
     import_source,
 )
@@ -63,6 +64,7 @@ def mesh(
     frame: FrameOpt = None,
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
+    trust_file_code: TrustCodeOpt = False,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -81,7 +83,7 @@ def mesh(
                                max_memory_mb=max_memory)
     options = MeshOptions(resolution=resolution, normals=normals, curvature=curvature, snap=snap, color=color,
                           operator=operator)
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
     result = mesh_checkpoint(checkpoint, output, options=options, reference=reference, device=device,
                              compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source,
                              workers=workers, scheduler=scheduler)

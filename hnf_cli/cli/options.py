@@ -78,9 +78,14 @@ FieldOpt = Annotated[Optional[str], typer.Option("--field", help="MODULE:FUNCTIO
                                                  "returns instead of a file. This imports and runs your own "
                                                  "Python code (the current folder is searched first).")]
 
+TrustCodeOpt = Annotated[bool, typer.Option("--trust-file-code", help="Load a .pt2 / TorchScript field file with "
+                                            "torch's own loader even where hnf's check refuses it (pickled "
+                                            "members, compiled code, operators that touch files). This RUNS CODE "
+                                            "FROM THE FILE: only for files you made or trust.")]
+
 
 def import_source(checkpoint: Path | None, config: Path | None, frame: str | None, frame_from_mesh: Path | None,
-                  field: str | None) -> tuple[Path, object]:
+                  field: str | None, trust_file_code: bool = False) -> tuple[Path, object]:
     """The field argument (a label named after the function with --field) and the
     :class:`~hnf_cli.interop.sources.SourceOptions` of the import options (None if none given)."""
     from hnf_cli.interop.sources import SourceOptions, parse_frame
@@ -89,9 +94,10 @@ def import_source(checkpoint: Path | None, config: Path | None, frame: str | Non
         raise HnfUsageError(f"give either a field file ({checkpoint}) or --field {field}, not both")
     if field is None and checkpoint is None:
         raise HnfUsageError("missing the field: pass a checkpoint or field file, or --field MODULE:FUNCTION")
-    options = SourceOptions(config=config, frame=parse_frame(frame), frame_from_mesh=frame_from_mesh, field=field)
+    options = SourceOptions(config=config, frame=parse_frame(frame), frame_from_mesh=frame_from_mesh, field=field,
+                            trust_code=trust_file_code)
     label = checkpoint if checkpoint is not None else Path(str(field).replace(":", "."))
-    return label, (options if options.any else None)
+    return label, (options if options.any or trust_file_code else None)
 
 
 class Arch(str, Enum):

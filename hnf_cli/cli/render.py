@@ -22,6 +22,7 @@ from hnf_cli.cli.options import (
     QuietOpt,
     SamplerOpt,
     SeedOpt,
+    TrustCodeOpt,
     import_source,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
@@ -76,6 +77,7 @@ def render(
     frame: FrameOpt = None,
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
+    trust_file_code: TrustCodeOpt = False,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -87,7 +89,7 @@ def render(
     """
     from hnf_cli.jobs.render import render_field
 
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
     result = render_field(checkpoint, output, methods=methods, shade_mode=shade_mode, azimuth=azimuth,
                           elevation=elevation, distance=distance, fov=fov, resolution=resolution, up=up,
                           reference=reference, error_max=error_max, background=background, sigma=_sigma(sigma),

@@ -12,6 +12,8 @@ from contextlib import AbstractContextManager, contextmanager, nullcontext
 from functools import wraps
 from typing import Any, TypeVar
 
+import click
+import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -91,6 +93,8 @@ def handle_errors(fn: F) -> F:
                  "--eval-points, --mc-resolution)", 1)
         except SystemExit:
             raise
+        except (click.exceptions.Exit, typer.Exit) as exc:  # an exit code the command chose itself
+            raise SystemExit(exc.exit_code) from None
         except Exception as exc:  # noqa: BLE001 - the CLI must never print a traceback
             if os.environ.get("HNF_DEBUG"):
                 raise

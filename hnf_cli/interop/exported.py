@@ -2,8 +2,9 @@
 Python callable named by ``--field module:function``.
 
 Each maps (N, m) float points to (N,) or (N, 1) values in its own coordinates; hnf wraps it
-in :class:`ExternalField`, checks the output shape on a probe batch of two sizes (a program
-exported with a static batch size is refused with the fix) and serves it to every operator
+in :class:`ExternalField`, checks the output's shape and finiteness on probe batches of two
+sizes (a program exported with a static batch size is refused with the fix) and serves it to
+every operator
 that needs only values (polyfit, FD, SFD) or autograd (AD, GAD). Such a field has no grid
 hnf can fine-tune or convert.
 """
@@ -57,7 +58,8 @@ class ExternalField(nn.Module):
 
 
 def check_output(field: ExternalField, what: str, fix: str) -> ExternalField:
-    """Evaluate ``field`` on probe batches; refuse a wrong output shape or non-float values."""
+    """Evaluate ``field`` on probe batches in [0, 1]^m (inside the domain of fields on [0, 1]^m
+    and on [-1, 1]^m alike); refuse a wrong output shape, non-float or non-finite values."""
     for n in PROBE_SIZES:
         points = torch.rand(n, field.config.dim, generator=torch.Generator().manual_seed(n))
         try:
@@ -75,29 +77,31 @@ def check_output(field: ExternalField, what: str, fix: str) -> ExternalField:
         if tuple(raw.shape) not in ((n,), (n, 1)):
             raise HnfError(f"{what} maps ({n}, {field.config.dim}) points to shape {tuple(raw.shape)}; hnf needs "
                            f"({n},) or ({n}, 1) signed distances (export only the SDF output)")
+        bad = int((~torch.isfinite(raw)).sum())
+        if bad:
+            raise HnfError(f"{what} returned NaN or infinite values at {bad} of {n} probe points in [0, 1]^"
+                           f"{field.config.dim}; hnf needs finite signed distances (is the field trained, and its "
+                           "output the SDF?)")
     return field
 
 
-def read_exported_program(path: Path) -> ExternalField:
-    """A ``torch.export`` program (``torch.export.save``)."""
-    try:
-        program = torch.export.load(str(path))
-    except Exception as exc:  # a damaged or foreign archive
-        raise HnfError(f"cannot load torch.export program {path} ({type(exc).__name__}); re-export it with "
-                       "torch.export.save") from None
-    module = program.module()
+def read_exported_program(path: Path, budget_bytes: int, trust_code: bool = False) -> ExternalField:
+    """A ``torch.export`` program (``torch.export.save``), read without running code from the
+    file unless ``trust_code`` (:mod:`hnf_cli.interop.pt2_archive`)."""
+    from hnf_cli.interop.pt2_archive import read_pt2_program
+
+    module = read_pt2_program(path, budget_bytes, trust_code=trust_code)
     return check_output(ExternalField(module), f"torch.export program {path}",
                         "export it with a dynamic batch dimension: torch.export.export(field, (x,), "
                         "dynamic_shapes={'x': {0: torch.export.Dim('n')}})")
 
 
-def read_torchscript(path: Path) -> ExternalField:
-    """A TorchScript file (``torch.jit.save``)."""
-    try:
-        module = torch.jit.load(str(path), map_location="cpu")
-    except Exception as exc:
-        raise HnfError(f"cannot load TorchScript file {path} ({type(exc).__name__}); re-save it with "
-                       "torch.jit.save") from None
+def read_torchscript(path: Path, budget_bytes: int, trust_code: bool = False) -> ExternalField:
+    """A TorchScript file (``torch.jit.save``), audited unless ``trust_code``
+    (:mod:`hnf_cli.interop.torchscript_archive`)."""
+    from hnf_cli.interop.torchscript_archive import read_torchscript_module
+
+    module = read_torchscript_module(path, budget_bytes, trust_code=trust_code)
     module.eval()
     return check_output(ExternalField(module), f"TorchScript field {path}",
                         "script or trace a module taking (N, 3) points")

@@ -84,7 +84,7 @@ def read_instant_ngp(path: Path, max_memory_mb: float | None = None) -> Checkpoi
     what = f"instant-ngp snapshot {path}"
     config = field_config_from_tcnn(obj.get("encoding"), obj.get("network"), dim=3, what=what)
     params_type = snap.get("params_type", "__half")
-    if params_type not in PARAM_TYPES:
+    if not isinstance(params_type, str) or params_type not in PARAM_TYPES:
         raise HnfError(f"{what}: unknown params_type {params_type!r} (hnf reads __half and float)")
     binary = snap.get("params_binary")
     if not isinstance(binary, (bytes, bytearray)):

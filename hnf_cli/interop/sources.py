@@ -47,9 +47,13 @@ class SourceOptions:
     """``--frame-from-mesh MESH``: instant-ngp's unit-cube normalisation of MESH."""
     field: str | None = None
     """``--field module:function``: a Python callable (runs the user's code)."""
+    trust_code: bool = False
+    """``--trust-file-code``: load a ``.pt2`` / TorchScript file with torch's own loader even
+    where hnf's audit refuses it (that loader can run code from the file)."""
 
     @property
     def any(self) -> bool:
+        """Whether an import option is given (``trust_code`` is not one: it changes no field)."""
         return any(v is not None for v in (self.config, self.frame, self.frame_from_mesh, self.field))
 
 
@@ -155,8 +159,17 @@ def load_source(path: str | Path | None, device: str | torch.device = "cpu", *,
             raise HnfUsageError(f"{path} is an hnf checkpoint; it carries its own config and frame, so --config, "
                                 "--frame and --frame-from-mesh apply to imported fields only")
         return load_checkpoint(path, device, max_memory_mb=max_memory_mb)
-    return _finish(_read(fmt, path, data if fmt in ("tcnn-state", "hnf-derivatives") else None, options,
-                         max_memory_mb), path, fmt, options, device)
+    try:
+        ckpt = _read(fmt, path, data if fmt in ("tcnn-state", "hnf-derivatives") else None, options, max_memory_mb)
+    except (HnfError, MemoryError):
+        raise
+    except (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError, RecursionError,
+            RuntimeError, UnicodeError, zipfile.BadZipFile) as exc:
+        # a malformed file the specific checks did not foresee: still the input's fault, named as such
+        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+        raise HnfError(f"{path} is a malformed {fmt} file ({type(exc).__name__}: {reason}); hnf could not read "
+                       "it") from None
+    return _finish(ckpt, path, fmt, options, device)
 
 
 def _read(fmt: str, path: Path, data: Any, options: SourceOptions, max_memory_mb: float | None) -> Checkpoint:
@@ -169,7 +182,8 @@ def _read(fmt: str, path: Path, data: Any, options: SourceOptions, max_memory_mb
         return instant_ngp.read_instant_ngp(path, max_memory_mb)
     if fmt in ("torch.export", "torchscript"):
         reader = exported.read_exported_program if fmt == "torch.export" else exported.read_torchscript
-        return Checkpoint(field=reader(path), center=[0.0] * 3, scale=1.0, source={"kind": "import", "format": fmt})
+        field = reader(path, memory_budget_bytes(max_memory_mb), options.trust_code)
+        return Checkpoint(field=field, center=[0.0] * 3, scale=1.0, source={"kind": "import", "format": fmt})
     config = torch_state.read_json_config(options.config, str(path))
     if fmt == "tcnn-state":
         return torch_state.read_tcnn_state(data, path, config, max_memory_mb)

@@ -13,6 +13,7 @@ and padded rows are never read, so they are dropped on import and written as zer
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -42,7 +43,8 @@ def _int(block: dict, key: str, default: int | None, what: str) -> int:
     if value is None:
         raise HnfError(f"{what}: the config has no {key}; pass the tiny-cuda-nn JSON config the field was "
                        "trained with (--config)")
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or int(value) != value:
         raise HnfError(f"{what}: {key} must be an integer, got {value!r}")
     return int(value)
 
@@ -73,8 +75,8 @@ def field_config_from_tcnn(encoding: Any, network: Any, *, dim: int, out_dim: in
     levels = (_int(encoding, "n_features", None, what) // max(features, 1) if "n_features" in encoding
               else _int(encoding, "n_levels", 16, what))
     scale = encoding.get("per_level_scale", 2.0)
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)):
-        raise HnfError(f"{what}: per_level_scale must be a number, got {scale!r}")
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):
+        raise HnfError(f"{what}: per_level_scale must be a finite number, got {scale!r}")
     try:
         return FieldConfig(
             layout="tcnn", arch="ngp" if grid_type == "Hash" else "dense", dim=dim, out_dim=out_dim,

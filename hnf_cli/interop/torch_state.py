@@ -19,7 +19,6 @@ Both are ``torch.save`` files of tensors and plain values, read with
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 from typing import Any
@@ -37,11 +36,16 @@ from hnf_cli.interop.tcnn_config import (
     unpack_network,
     unpack_params,
 )
+from hnf_cli.io.safe_json import parse_json
 
 AUTHORS_ENCODING = {"otype": "HashGrid", "type": "Hash", "n_levels": 16, "n_features_per_level": 2,
                     "log2_hashmap_size": 19, "base_resolution": 16, "per_level_scale": (2048 / 16) ** (1 / 15),
                     "interpolation": "Linear"}
 """The encoding ``models/tcnn_ingp.py`` builds from the authors' configs (max_res 2048)."""
+
+
+MAX_CONFIG_BYTES = 2**20
+"""Largest ``--config`` file read (tiny-cuda-nn configs are a few hundred bytes)."""
 
 
 def read_json_config(path: Path | None, what: str) -> dict[str, Any] | None:
@@ -51,10 +55,10 @@ def read_json_config(path: Path | None, what: str) -> dict[str, Any] | None:
     path = Path(path)
     if not path.is_file():
         raise HnfUsageError(f"--config {path} does not exist; pass the tiny-cuda-nn JSON config of {what}")
-    try:
-        data = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise HnfError(f"--config {path} is not valid JSON ({exc}); pass the tiny-cuda-nn JSON config") from None
+    if path.stat().st_size > MAX_CONFIG_BYTES:
+        raise HnfError(f"--config {path} is {path.stat().st_size} bytes, far larger than a tiny-cuda-nn config; pass "
+                       "the JSON config the field was trained with")
+    data = parse_json(path.read_bytes(), f"--config {path}", fix="pass the tiny-cuda-nn JSON config")
     if not isinstance(data, dict):
         raise HnfError(f"--config {path} is not a JSON object with encoding and network blocks")
     return data

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import os
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 from hnf_cli.errors import HnfError, HnfUsageError
@@ -104,13 +105,21 @@ def check_allocation(what: str, need_bytes: float, budget_bytes: int, fix: str) 
                        f"{fix}")
 
 
-def check_torch_archive(path: str | Path, budget_bytes: int, what: str, fix: str) -> None:
+MAX_COMPRESSED_MEMBER_BYTES = 64 * 2**20
+"""Largest declared size of a member that may be compressed (TorchScript's code files)."""
+
+
+def check_torch_archive(path: str | Path, budget_bytes: int, what: str, fix: str,
+                        may_compress: Callable[[str], bool] | None = None) -> None:
     """Check a ``torch.save`` zip archive's members before ``torch.load`` reads them.
 
     Refuses (with :class:`HnfError`) a file that is not a zip archive, a compressed
     member (``torch.save`` stores members uncompressed; a compressed one could inflate
     without bound), a pickle over :data:`MAX_PICKLE_BYTES` and members whose declared
     sizes add up to more than the file itself or than ``budget_bytes``.
+    ``may_compress(name)`` names members that may be compressed (``torch.jit.save``
+    deflates its code): each declares at most :data:`MAX_COMPRESSED_MEMBER_BYTES`, which
+    is what the readers allocate, and counts against the budget.
     """
     path = Path(path)
     try:
@@ -119,8 +128,15 @@ def check_torch_archive(path: str | Path, budget_bytes: int, what: str, fix: str
     except (zipfile.BadZipFile, OSError, ValueError) as exc:
         raise HnfError(f"{what} {path} is unreadable (not a torch zip archive: {exc}); {fix}") from None
     on_disk = path.stat().st_size
-    total = 0
+    total = inflated = 0
     for member in members:
+        if member.compress_type != zipfile.ZIP_STORED and may_compress is not None and may_compress(member.filename):
+            if member.file_size > MAX_COMPRESSED_MEMBER_BYTES:
+                raise HnfError(f"{what} {path} declares a {_size(member.file_size)} compressed member "
+                               f"({member.filename}), far larger than any such file holds; {fix}")
+            total += member.compress_size
+            inflated += member.file_size
+            continue
         if member.compress_type != zipfile.ZIP_STORED:
             raise HnfError(f"{what} {path} has a compressed member ({member.filename}); torch.save never writes "
                            f"one, so the file was not made by hnf and was not loaded; {fix}")
@@ -131,7 +147,7 @@ def check_torch_archive(path: str | Path, budget_bytes: int, what: str, fix: str
     if total > on_disk:
         raise HnfError(f"{what} {path} declares {_size(total)} of content in a {_size(on_disk)} file "
                        f"(corrupt or crafted); {fix}")
-    check_allocation(f"{what} {path}", total, budget_bytes, fix)
+    check_allocation(f"{what} {path}", total + inflated, budget_bytes, fix)
 
 
 def _size(nbytes: float) -> str:

@@ -58,6 +58,38 @@ SILENT = Reporter()
 
 # --------------------------------------------------------------------------- checks
 
+NON_FINITE_REFUSED = 0.5
+"""Share of points with NaN or infinite outputs above which a job refuses to write them."""
+
+
+def non_finite_rows(columns: dict[str, Any], n: int) -> int:
+    """How many of ``n`` rows hold a NaN or infinity in any float column of ``columns``."""
+    import numpy as np
+
+    bad = np.zeros(n, dtype=bool)
+    for values in columns.values():
+        values = np.asarray(values)
+        if values.dtype.kind == "f" and values.ndim >= 1 and len(values) == n:
+            bad |= ~np.isfinite(values.reshape(n, -1)).all(axis=1)
+    return int(bad.sum())
+
+
+def check_non_finite(count: int, n: int, what: str, reporter: Reporter) -> int:
+    """Refuse (:class:`HnfError`, nothing written) when over :data:`NON_FINITE_REFUSED` of
+    ``n`` outputs are NaN or infinite; warn with the count when any are. Returns ``count``.
+
+    >>> check_non_finite(0, 10, "normals", SILENT)
+    0
+    """
+    if count and (count == n or count > NON_FINITE_REFUSED * n):
+        raise HnfError(f"{what}: the field gave NaN or infinite results at {count} of {n} points, so nothing was "
+                       "written; check that the points lie in the field's domain and that its output is finite "
+                       "there")
+    if count:
+        reporter.warn(f"{what}: {count} of {n} points got NaN or infinite results (outside the field's domain?); "
+                      "they are written as such and counted in the report (non_finite_points)")
+    return count
+
 
 def require_positive(name: str, value: float | int | None, *, allow_none: bool = False) -> None:
     """Refuse a non-positive or non-finite option value with a usage error."""

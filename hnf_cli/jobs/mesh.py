@@ -26,12 +26,14 @@ from hnf_cli.errors import HnfUsageError
 from hnf_cli.jobs.common import (
     SILENT,
     Reporter,
+    check_non_finite,
     check_reference_mesh,
     check_seed,
     compile_wanted,
     evaluations_per_point,
     is_compiled,
     maybe_compiled,
+    non_finite_rows,
     resolve_device,
 )
 from hnf_cli.methods import CURVATURE_METHODS, GRADIENT_METHODS, OperatorOptions
@@ -199,6 +201,8 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
         normals, scalars, timing = _vertex_derivatives(ckpt, vertices, options, torch_device, reporter)
         normals = mesh_normals if options.normals == "mesh" else normals
         seconds.update(timing)
+    non_finite = check_non_finite(non_finite_rows({"normals": normals, **scalars}, len(vertices)), len(vertices),
+                                  "hnf mesh (vertex normals and values)", reporter)
     colors = None
     if "quality" in scalars and options.color:
         from hnf_cli.io.encode import colormap
@@ -216,7 +220,7 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
                      **({"curvature_method": options.curvature_method} if options.curvature != "none" else {})},
         "device": str(torch_device), "frame": "source (mesh) frame; sigma and h in the normalised frame",
         "compiled": is_compiled(ckpt.field),
-        "compile_choice": "auto" if auto else "given",
+        "compile_choice": "auto" if auto else "given", "non_finite_vertices": non_finite,
     }
     if reference is not None:
         t0 = time.perf_counter()

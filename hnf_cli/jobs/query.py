@@ -17,12 +17,14 @@ from hnf_cli.jobs.common import (
     SILENT,
     Reporter,
     check_memory,
+    check_non_finite,
     check_reference_mesh,
     check_seed,
     choose_sigma,
     evaluations_per_point,
     is_compiled,
     maybe_compiled,
+    non_finite_rows,
     resolve_device,
     warn_if_other_mesh,
 )
@@ -138,6 +140,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
             results = compute_curvature(ckpt.field, pts, quantity, opts, progress=update, sigma=point_sigma)
     seconds = time.perf_counter() - started
     source_points, datasets = to_source_frame(ckpt, pts, results, quantity)
+    non_finite = check_non_finite(non_finite_rows(datasets, len(pts)), len(pts), f"hnf {kind}", reporter)
     if not str(out).lower().endswith((".h5", ".hdf5")):
         # the fit's uncertainty goes to HDF5 only: the columns of the text, PLY and NPY outputs
         # stay as they were (a per-point sigma, new with adaptive, goes everywhere)
@@ -149,7 +152,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         **({"quantity": quantity} if quantity else {}), "settings": opts.to_attrs(),
         "device": str(torch_device), "compiled": is_compiled(ckpt.field),
         "seconds": seconds, "points_per_second": len(pts) / max(seconds, 1e-9),
-        "gradient_norm": gradient_norm_stats(results["gradient"]),
+        "gradient_norm": gradient_norm_stats(results["gradient"]), "non_finite_points": non_finite,
     }
     if choice is not None:
         report["sigma_selection"] = choice.report()

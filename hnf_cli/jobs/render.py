@@ -13,7 +13,16 @@ from typing import Any
 import numpy as np
 
 from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
-from hnf_cli.jobs.common import SILENT, Reporter, maybe_compiled, require_positive, resolve_device, warn_if_other_mesh
+from hnf_cli.jobs.common import (
+    SILENT,
+    Reporter,
+    check_non_finite,
+    maybe_compiled,
+    non_finite_rows,
+    require_positive,
+    resolve_device,
+    warn_if_other_mesh,
+)
 from hnf_cli.methods import METHODS
 
 DEPTH_TOLERANCE = 0.02
@@ -178,13 +187,15 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
         with reporter.bar(f"normals {method}", len(points)) as update:
             normals = R.field_normals(field, points, method, settings, progress=update)
         seconds = time.perf_counter() - t0
+        non_finite = check_non_finite(non_finite_rows({"normals": normals}, len(normals)), len(normals),
+                                      f"hnf render ({method} normals at the surface pixels)", reporter)
         full = np.full((len(hit), 3), np.nan)
         full[hit] = normals
         normals_full[method] = full
         shaded[method] = R.to_image(R.shade(normals, shade_mode, view=view, camera=camera, up=up), hit, width,
                                     height, bg)
         rows_report[method] = {"parameter": METHODS[method].parameter, "value": settings.value(method),
-                               "seconds": seconds}
+                               "seconds": seconds, "non_finite_pixels": non_finite}
 
     # ---- mesh reference and errors
     ref_report: dict[str, Any] | None = None

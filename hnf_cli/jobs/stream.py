@@ -56,6 +56,7 @@ class BlockResult:
     value: np.ndarray | None
     seconds: float
     host: str = ""
+    non_finite: int = 0  # rows with a NaN or infinity in any column
 
 
 @dataclass
@@ -149,6 +150,7 @@ def compute_block(job: BlockJob, start: int, points: np.ndarray) -> BlockResult:
     import torch
 
     from hnf_cli.io.points import check_in_domain
+    from hnf_cli.jobs.common import non_finite_rows
     from hnf_cli.query import compute_curvature, compute_normals, to_source_frame
 
     started = time.perf_counter()
@@ -168,7 +170,8 @@ def compute_block(job: BlockJob, start: int, points: np.ndarray) -> BlockResult:
     first = datasets[next(iter(datasets))]
     value = first if job.quantity is not None and first.ndim == 1 else None
     return BlockResult(start=start, columns={"points": source_points, **datasets}, grad_norm=grad_norm, value=value,
-                       seconds=time.perf_counter() - started, host=socket.gethostname())
+                       seconds=time.perf_counter() - started, host=socket.gethostname(),
+                       non_finite=non_finite_rows(datasets, len(points)))
 
 
 def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: int, opts: Any,
@@ -183,7 +186,13 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
     from hnf_cli.io.limits import pin_mmap_threshold
     from hnf_cli.io.point_stream import ArraySource, open_points
     from hnf_cli.io.stream_outputs import stream_output
-    from hnf_cli.jobs.common import choose_sigma, compile_wanted, evaluations_per_point, resolve_device
+    from hnf_cli.jobs.common import (
+        check_non_finite,
+        choose_sigma,
+        compile_wanted,
+        evaluations_per_point,
+        resolve_device,
+    )
     from hnf_cli.jobs.query import QueryReport, output_attrs
     from hnf_cli.query import query_points
 
@@ -219,11 +228,13 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
         rows = {"shard": f"{shard[0]}/{shard[1]}", "first_index": lo, "total_points": source.n} if shard else None
         attrs = output_attrs(kind, opts, ckpt.sha256, source.origin, quantity, choice, rows)
         grad, value = RunningStats(), RunningStats()
+        non_finite = [0]
         started = time.perf_counter()
         engine: dict[str, Any] = {"engine": "local"}
         with stream_output(out, hi - lo, attrs=attrs, force=force) as writer, reporter.bar(kind, hi - lo) as update:
             def consume(result: BlockResult) -> None:
                 writer.write(result.start - lo, result.columns)
+                non_finite[0] += result.non_finite
                 grad.add(result.grad_norm)
                 if result.value is not None:
                     value.add(result.value)
@@ -239,13 +250,14 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
                 with connect(workers=workers, scheduler=scheduler) as client:
                     engine = map_blocks(client, compute_block, job, ranges, source.read, consume,
                                         prepare=_checkpoint)
+            check_non_finite(non_finite[0], hi - lo, f"hnf {kind}", reporter)  # inside: a refusal writes nothing
         seconds = time.perf_counter() - started
     report: dict[str, Any] = {
         "command": kind, "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "output": out,
         "points": hi - lo, "points_from": source.origin, **({"quantity": quantity} if quantity else {}),
         "settings": opts.to_attrs(), "device": str(torch_device), "compiled": job.compiled,
         "seconds": seconds, "points_per_second": (hi - lo) / max(seconds, 1e-9),
-        "gradient_norm": grad.summary(),
+        "gradient_norm": grad.summary(), "non_finite_points": non_finite[0],
         "streamed": {"input_streamed": source.streamed, "block": block, "blocks": len(ranges),
                      **({"shard": f"{shard[0]}/{shard[1]}", "rows": [lo, hi], "total_points": source.n}
                         if shard is not None else {}), **engine},
