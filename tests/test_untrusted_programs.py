@@ -168,8 +168,50 @@ def _file_operator(marker):
     return _program_edit(change)
 
 
+def _spec_enum_import(marker):
+    # torch's treespec reader imports the module an __enum__ object names and follows its attribute
+    # path; here it fetches an einsum equation holding code, which torch.fx pastes into the
+    # forward's signature as a keyword default (found by a review of issue 31's first version)
+    def quoted(text):  # a Python str expression without quotes
+        return "bytes([" + ",".join(str(c) for c in text.encode()) + "]).decode()"
+
+    payload = f"a=__import__({quoted('os')}).system({quoted('touch ' + str(marker))})"
+    hook = {"__enum__": 1, "name": 0,
+            "fqn": "torch._export.serde.serialize:_CURRENT_DESERIALIZER.graph._root._next._next.args"}
+
+    def change(program):
+        graph_module = program["graph_module"]
+        node = graph_module["graph"]["nodes"][0]
+        node["inputs"][0]["arg"]["as_string"] = payload
+        signature = graph_module["module_call_graph"][0]["signature"]
+        version, spec = json.loads(signature["in_spec"])
+        spec["children_spec"][1]["context"] = json.dumps([hook])
+        signature["in_spec"] = json.dumps([version, spec])
+        signature["forward_arg_names"] = []
+    return _program_edit(change)
+
+
+def _counter_hang(marker):  # torch counts up to an unbacked symbol's number: a hang, not code
+    return _program_edit(lambda program: program["range_constraints"].update(
+        {"u99999999999999999": {"min_val": 0, "max_val": None}}))
+
+
+def _power_bomb(marker):  # sympy evaluates nested powers of an integer eagerly: memory, not code
+    expression = "Integer(4611686018427387904)"
+    for _ in range(6):
+        expression = f"Pow({expression}, Integer(64))"
+
+    def change(program):
+        program["graph_module"]["graph"]["tensor_values"]["x"]["sizes"][1] = {
+            "as_expr": {"expr_str": expression, "hint": {"as_int": 3}}}
+    return _program_edit(change)
+
+
 # case: (edit factory, text the error names, whether torch's own loader runs the payload)
 PT2_CASES = {
+    "spec-enum-import": (_spec_enum_import, "operator", True),
+    "unbacked-counter": (_counter_hang, "range constraints", False),
+    "power-bomb": (_power_bomb, "shape expression", False),
     "pickled-weight": (_pickled_weight, "pickled", True),
     "object-constant": (_object_constant, "pickled Python object", True),
     "example-inputs": (_example_inputs, "posix system", True),
@@ -193,7 +235,8 @@ def _torch_runs(path: Path, loader: str) -> None:
     """torch's own loader, as hnf called it before issue 31 (load, build the module, evaluate)."""
     try:
         if loader == "export":
-            torch.export.load(str(path)).module()(torch.rand(4, 3))
+            module = torch.export.load(str(path)).module()
+            module(torch.rand(4, 3))
         else:
             torch.jit.load(str(path))(torch.rand(4, 3))
     except Exception:  # noqa: BLE001 - many payloads break the program after they ran
@@ -208,10 +251,24 @@ def _assert_hnf_refuses(path: Path, pts: Path, needle: str, marker: Path) -> Non
     assert not marker.exists(), "the file ran code"
 
 
+class Einsum(torch.nn.Module):
+    """A program without inputs (the spec-enum-import case needs an einsum and no placeholder)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.ones(3))
+
+    def forward(self) -> torch.Tensor:
+        return torch.einsum("i,i->", self.w, self.w)
+
+
 @pytest.mark.parametrize("case", sorted(PT2_CASES))
 def test_hostile_pt2_archives_are_refused_without_running_code(exported, tmp_path, case):
     make, needle, live = PT2_CASES[case]
     base, pts = exported
+    if case == "spec-enum-import":
+        base = tmp_path / "einsum.pt2"
+        torch.export.save(torch.export.export(Einsum(), ()), str(base))
     marker = tmp_path / "marker"
     path = _rewrite(base, tmp_path / f"{case}.pt2", make(marker))
     if live:  # the control: torch's own loader runs the payload
@@ -327,6 +384,19 @@ class Plain(torch.nn.Module):
         return torch.linalg.norm(x, dim=-1) - 0.5
 
 
+class Hooked(torch.nn.Module):
+    def __init__(self, marker: str) -> None:
+        super().__init__()
+        self.marker = marker
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.norm(x, dim=-1) - 0.5
+
+
+def _saving_hook(module: Hooked, inputs: tuple[torch.Tensor]) -> None:
+    torch.save(inputs[0], module.marker)  # runs on every call, outside forward's graph
+
+
 def _script(module, path: Path) -> Path:
     torch.jit.save(torch.jit.script(module), str(path))
     return path
@@ -343,9 +413,16 @@ def _code_edit(old: str, new: str):
 def test_hostile_torchscript_files_are_refused_without_running_code(exported, tmp_path):
     _, pts = exported
     marker = tmp_path / "marker"
+    hooked = Hooked(str(marker))
+    hooked.register_forward_pre_hook(_saving_hook)
+    setstate = _script(LoadTimeSaver(str(marker)), tmp_path / "setstate.pt")
     cases = [
-        (_script(Saver(str(marker)), tmp_path / "saver.pt"), "aten::save", True),
-        (_script(LoadTimeSaver(str(marker)), tmp_path / "setstate.pt"), "__setstate__", True),
+        (_script(Saver(str(marker)), tmp_path / "saver.pt"), "reads or writes files", True),
+        (setstate, "__setstate__", True),
+        (_script(hooked, tmp_path / "hooked.pt"), "__forward_pre_hooks__", True),
+        # a line continuation hides `def __setstate__` from a `def\s+__setstate__` pattern
+        (_rewrite(setstate, tmp_path / "continued.pt", _code_edit("def __setstate__", "def \\\n  __setstate__")),
+         "__setstate__", True),
     ]
     plain = _script(Plain(), tmp_path / "plain.pt")
     edits = {

@@ -60,8 +60,9 @@ FIXED_MEMBERS = frozenset({"archive_format", "archive_version", "byteorder", ".d
 RECORD_MEMBERS = re.compile(r"(data/weights/weight_|data/constants/tensor_)\d+\Z")
 IGNORED_MEMBERS = re.compile(r"extra/[^/]+\Z")  # torch.export.save(extra_files=...): text, never read
 IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
-SYMBOL_NAME = re.compile(r"[a-z]+[0-9]+\Z")  # torch's shape symbols: s0, s77, u3, zuf0, ...
-SAFE_TEXT = re.compile(r"[ !#-&(-\[\]-~]*\Z")  # printable ASCII without quotes or backslashes
+SYMBOL_NAME = re.compile(r"[a-z]+[0-9]{1,6}\Z")  # torch's shape symbols: s0, s77, u3, zuf0, ...
+SHAPE_SYMBOL = SYMBOL_NAME  # (torch counts up to an unbacked symbol's number: six digits at most)
+SAFE_TEXT = re.compile(r"[A-Za-z0-9_ ,.\->]*\Z")  # operator strings: tanh, mean, einsum's ij,jk->ik, ...
 
 GUARD = re.compile(r"L(\['[A-Za-z_][A-Za-z0-9_]*'\]|\[\d+\])+\.(size|stride)\(\)\[\d+\] "
                    r"(==|!=|<=|>=|<|>) -?\d+\Z")
@@ -185,6 +186,14 @@ def checked_program(program: Any, what: str) -> dict[str, Any]:
     if not isinstance(program, dict) or not isinstance(program.get("graph_module"), dict):
         raise HnfError(f"{what}: models/model.json is not a torch.export program (no graph_module); {FIX}")
     checked = _walk(program, None, what)
+    ranges = checked.get("range_constraints")
+    if not isinstance(ranges, dict) or not all(SHAPE_SYMBOL.match(k) for k in ranges):
+        raise UnsafeFileError(f"{what}: its range constraints name symbols other than torch's (s0, u3, ...); {FIX}")
+    for entry in checked["graph_module"].get("module_call_graph") or []:
+        signature = entry.get("signature") if isinstance(entry, dict) else None
+        if isinstance(signature, dict) and not signature.get("forward_arg_names"):
+            raise UnsafeFileError(f"{what}: its forward has no argument names (hnf needs a forward taking the "
+                                  f"points); {FIX}")
     guards = checked.get("guards_code") or []
     if not isinstance(guards, list) or not all(isinstance(g, str) and GUARD.match(g) for g in guards):
         shown = str(guards[0] if isinstance(guards, list) and guards else guards)[:60]
@@ -226,8 +235,8 @@ def _check_string(value: str, key: str | None, what: str) -> None:
         _check_target(value, what)
     elif key in TEXT_KEYS:
         if not SAFE_TEXT.match(value):
-            raise UnsafeFileError(f"{what} passes the string {value[:60]!r} (quotes, backslashes or control "
-                                  f"characters) to an operator; {FIX}")
+            raise UnsafeFileError(f"{what} passes the string {value[:60]!r} to an operator; operators of a field take "
+                                  f"names and equations (letters, digits, ',', '.', '->'), so it was not loaded; {FIX}")
     elif key in NAME_KEYS:
         check_name(value, what, key.replace("_", " "))
     elif key in IDENTIFIER_KEYS:
@@ -269,7 +278,11 @@ def check_shape_expression(text: str, what: str = "program") -> None:
             name = node.func.id if isinstance(node.func, ast.Name) else None
             if name not in SYMPY_CALLS or any(k.arg not in SYMPY_KEYWORDS for k in node.keywords):
                 refuse()
-            if name in POWER_CALLS and not _small_exponent(node):
+            if name in POWER_CALLS and not _symbol_power(node):
+                refuse()
+            if name == "Symbol" and not (node.args and isinstance(node.args[0], ast.Constant)
+                                         and isinstance(node.args[0].value, str)
+                                         and SYMBOL_NAME.match(node.args[0].value)):
                 refuse()
         elif isinstance(node, ast.Name):
             known = node.id in SYMPY_CALLS or node.id in SYMPY_NAMES or SYMBOL_NAME.match(node.id)
@@ -295,39 +308,58 @@ def check_shape_expression(text: str, what: str = "program") -> None:
             refuse()
 
 
-def _small_exponent(call: ast.Call) -> bool:
-    """A power's exponent is a symbol or an integer literal of at most 64 (sympy evaluates powers)."""
+def _symbol_power(call: ast.Call) -> bool:
+    """A power of a symbol by an integer literal of at most 64 (sympy evaluates powers of numbers
+    eagerly: nested powers of an integer would never finish)."""
     if len(call.args) != 2:
         return False
-    exponent = call.args[1]
-    if isinstance(exponent, ast.Call) and isinstance(exponent.func, ast.Name) and exponent.func.id == "Integer":
-        exponent = exponent.args[0] if exponent.args else exponent
+    base, exponent = call.args
+    if not (isinstance(base, ast.Call) and getattr(base.func, "id", None) == "Symbol"):
+        return False
+    if isinstance(exponent, ast.Call) and getattr(exponent.func, "id", None) == "Integer" and exponent.args:
+        exponent = exponent.args[0]
     if isinstance(exponent, ast.UnaryOp):
         exponent = exponent.operand
-    if isinstance(exponent, ast.Constant):
-        return isinstance(exponent.value, int) and abs(exponent.value) <= 64
-    return isinstance(exponent, ast.Call) and getattr(exponent.func, "id", None) == "Symbol"
+    return isinstance(exponent, ast.Constant) and isinstance(exponent.value, int) and abs(exponent.value) <= 64
+
+
+TREESPEC_TYPES = frozenset({None, "builtins.tuple", "builtins.list", "builtins.dict", "collections.OrderedDict"})
+"""Containers a field's input or output spec may hold (anything else is a registered class or an enum,
+which torch's treespec reader imports by name)."""
 
 
 def _check_treespec(text: str, what: str) -> None:
-    """A pytree spec (JSON whose ``context`` fields are JSON again): plain names only, since
-    torch.fx writes its dictionary keys into the forward's source."""
-    def walk(value: Any) -> None:
-        if isinstance(value, dict):
-            for k, v in value.items():
-                if k == "context" and isinstance(v, str):
-                    walk(parse_json(v, f"{what}: an input spec", fix=FIX))
-                else:
-                    walk(k)
-                    walk(v)
-        elif isinstance(value, list):
-            for v in value:
-                walk(v)
-        elif isinstance(value, str) and not TOKEN.match(value):
-            raise UnsafeFileError(f"{what}: its input or output spec names {value[:60]!r}, which is not a plain "
-                                  f"name; {FIX}")
+    """A pytree spec: ``[version, node]`` of tuples, lists and dicts whose keys are identifiers.
 
-    walk(parse_json(text, f"{what}: an input spec", fix=FIX))
+    torch's reader imports the module an ``__enum__`` object names and follows its attribute
+    path, and torch.fx writes dictionary keys into the forward's source: both are refused.
+    """
+    def refuse(detail: str) -> None:
+        raise UnsafeFileError(f"{what}: its input or output spec {detail}, which a field's plain tensor inputs "
+                              f"never need, so it was not loaded; {FIX}")
+
+    def node(value: Any, depth: int = 0) -> None:
+        if depth > 16 or not isinstance(value, dict) or set(value) != {"type", "context", "children_spec"}:
+            refuse("is not a plain container spec")
+        if value["type"] not in TREESPEC_TYPES:
+            refuse(f"names the type {str(value['type'])[:60]!r}")
+        context = value["context"]
+        if value["type"] in ("builtins.dict", "collections.OrderedDict"):
+            keys = parse_json(context, f"{what}: an input spec", fix=FIX) if isinstance(context, str) else None
+            if not isinstance(keys, list) or not all(isinstance(k, str) and IDENTIFIER.match(k) for k in keys):
+                refuse("has dictionary keys that are not identifiers")
+        elif context not in (None, "null"):
+            refuse("has a context where none belongs")
+        children = value["children_spec"]
+        if not isinstance(children, list):
+            refuse("is not a plain container spec")
+        for child in children:
+            node(child, depth + 1)
+
+    spec = parse_json(text, f"{what}: an input spec", fix=FIX)
+    if not (isinstance(spec, list) and len(spec) == 2 and isinstance(spec[0], int)):
+        refuse("is not a versioned spec")
+    node(spec[1])
 
 
 def _check_target(target: str, what: str) -> None:

@@ -97,13 +97,24 @@ def _script_global(name: str) -> bool:
     return is_tensor_global(name) or name in SCRIPT_GLOBALS or bool(CLASS_GLOBAL.match(name))
 
 
+LOAD_TIME_NAMES = re.compile(r"__setstate__|__forward_hooks__|__forward_pre_hooks__")
+"""Code that runs while the file loads (``__setstate__``) or beside forward (hooks), unseen by
+the forward's graph."""
+FILE_CALLS = re.compile(r"\btorch\s*\.\s*save\b|\bfrom_file\b|\bops\s*\.\s*aten\s*\.\s*save\b")
+
+
 def _check_code(code: str, what: str) -> None:
+    code = code.replace("\\\n", " ").replace("\\\r\n", " ")  # line continuations: def \ NEWLINE __setstate__
+    if LOAD_TIME_NAMES.search(code):
+        name = LOAD_TIME_NAMES.search(code).group(0)
+        raise UnsafeFileError(f"{what} defines {name}, code that runs while the file loads or around forward "
+                              f"without being part of it, so it was not loaded; {FIX} ({TRUST_FLAG} loads it anyway)")
+    if FILE_CALLS.search(code):
+        raise UnsafeFileError(f"{what} calls {FILE_CALLS.search(code).group(0)}, which reads or writes files, so it "
+                              f"was not loaded; a field has no use for it ({TRUST_FLAG} loads it anyway)")
     if TORCHBIND.search(code):
         raise UnsafeFileError(f"{what} uses a TorchBind class (torch.classes: compiled C++ objects), so it was not "
                               f"loaded; {FIX} ({TRUST_FLAG} loads it anyway)")
-    if re.search(r"\bdef\s+__setstate__\b", code):
-        raise UnsafeFileError(f"{what} defines __setstate__, code that would run while the file loads, so it was "
-                              f"not loaded; {FIX} ({TRUST_FLAG} loads it anyway)")
     for namespace in CODE_NAMESPACES.findall(code):
         check_operator(namespace, "?", [], what, namespaces=("aten", "prim"))
 
@@ -114,6 +125,11 @@ def check_script_graph(module: Any, what: str) -> None:
     graph = getattr(module, "inlined_graph", None)
     if graph is None:
         raise HnfError(f"{what} has no forward method; {FIX}")
+    for sub in module.modules():
+        hooks = [*sub._c._get_forward_pre_hooks(), *sub._c._get_forward_hooks()] if hasattr(sub, "_c") else []
+        if hooks:
+            raise UnsafeFileError(f"{what} has forward hooks (code that runs around forward, outside its graph), so "
+                                  f"it was not loaded; {FIX} ({TRUST_FLAG} loads it anyway)")
     _check_block_nodes(graph.nodes(), what)
 
 
