@@ -16,12 +16,17 @@ help:
 	  printf "  %-18s %s\n", substr($$0, 1, n - 1), substr($$0, n + 2); next } \
 	  /^##/ { sub(/^## ?/, ""); printf "  %-18s %s\n", "", $$0 }' $(firstword $(MAKEFILE_LIST))
 
-## setup: create .venv with the CPU build of torch 2.13.0 and hnf (editable) + test tools
+## setup: create .venv with the CPU build of torch 2.13.0 and hnf (editable) + test tools, and
+## nerfstudio 1.1.5 without its dependencies (its field modules' few imports only) for the tests
+## that check hnf against nerfstudio's own SDFField (hnf itself never imports nerfstudio)
+NERFSTUDIO_TEST_DEPS := jaxtyping msgspec websockets imageio tensorboard
 setup:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --no-deps nerfstudio==1.1.5 viser==0.2.7
+	$(BIN)/python -m pip install --quiet $(NERFSTUDIO_TEST_DEPS)
 
 ## demo: the main job on the built-in torus (no download, no shared file): train a
 ## field, then autodiff vs polynomial-fit normals (errors against the exact torus) and

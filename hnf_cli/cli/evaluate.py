@@ -24,6 +24,7 @@ from hnf_cli.cli.options import (
     QuietOpt,
     SamplerOpt,
     SeedOpt,
+    StepOpt,
     TrustCodeOpt,
     import_source,
 )
@@ -74,6 +75,7 @@ def evaluate(
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
     trust_file_code: TrustCodeOpt = False,
+    step: StepOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -86,7 +88,7 @@ def evaluate(
     """
     from hnf_cli.jobs.evaluate import evaluate_checkpoint
 
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = evaluate_checkpoint(checkpoint, mesh, methods=methods, curvature_methods=curvature_methods, sigma=sigma,
                                  gad_sigma=gad_sigma, h=h, sfd_h=sfd_h, curvature_sigma=curvature_sigma,
                                  curvature_h=curvature_h, k=k, sampler=sampler, degree=degree,
@@ -149,6 +151,7 @@ def sweep_sigma(
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
     trust_file_code: TrustCodeOpt = False,
+    step: StepOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -162,7 +165,7 @@ def sweep_sigma(
     """
     from hnf_cli.jobs.evaluate import sweep_sigma as run_sweep
 
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = run_sweep(checkpoint, mesh, target=target, method=method, k=k, sampler=sampler, degree=degree, fine=fine,
                        eval_points=eval_points, output=output, chunk=chunk, seed=seed, device=device,
                        compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)

@@ -23,6 +23,7 @@ from hnf_cli.cli.options import (
     SamplerOpt,
     SaveEveryOpt,
     SeedOpt,
+    StepOpt,
     TrustCodeOpt,
     import_source,
     parse_floats,
@@ -91,6 +92,7 @@ def finetune(
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
     trust_file_code: TrustCodeOpt = False,
+    step: StepOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -108,7 +110,7 @@ def finetune(
     single = _sigma(sigma) if sigma is not None else METHODS["polyfit"].default
     member_sigmas = parse_floats(sigmas, "--sigmas") if sigmas else (single,)
     member_hs = parse_floats(hs, "--hs") if hs else (2 / 128,)
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = finetune_field(checkpoint, output, sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
                             lr_final=lr_final, fresh_consistency=fresh_consistency, lam=lam,
                             surface_weight=surface_weight, jitter=jitter, warmup=warmup,

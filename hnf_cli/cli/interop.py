@@ -18,6 +18,7 @@ from hnf_cli.cli.options import (
     JsonOpt,
     MemOpt,
     QuietOpt,
+    StepOpt,
     TrustCodeOpt,
     import_source,
 )
@@ -33,6 +34,7 @@ def import_(
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
     trust_file_code: TrustCodeOpt = False,
+    step: StepOpt = None,
     max_memory: MemOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -45,7 +47,7 @@ def import_(
     """
     from hnf_cli.jobs.interop import import_field
 
-    label, source = import_source(source_file, config, frame, frame_from_mesh, field, trust_file_code)
+    label, source = import_source(source_file, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = import_field(None if field else label, output, source=source, force=force, max_memory_mb=max_memory,
                           reporter=ConsoleReporter(quiet))
     emit_report(result.report, as_json=as_json, title=f"imported {result.report['format']} -> {output}")

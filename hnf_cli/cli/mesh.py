@@ -27,6 +27,7 @@ from hnf_cli.cli.options import (
     SchedulerOpt,
     SeedOpt,
     SigmaOpt,
+    StepOpt,
     TrustCodeOpt,
     WorkersOpt,
     import_source,
@@ -65,6 +66,7 @@ def mesh(
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
     trust_file_code: TrustCodeOpt = False,
+    step: StepOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -83,7 +85,7 @@ def mesh(
                                max_memory_mb=max_memory)
     options = MeshOptions(resolution=resolution, normals=normals, curvature=curvature, snap=snap, color=color,
                           operator=operator)
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = mesh_checkpoint(checkpoint, output, options=options, reference=reference, device=device,
                              compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source,
                              workers=workers, scheduler=scheduler)

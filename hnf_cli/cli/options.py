@@ -65,7 +65,8 @@ EvalPointsOpt = Annotated[int, typer.Option("--eval-points", help="Ground-truth 
 FieldArg = Annotated[Optional[Path], typer.Argument(
     help="The field: an hnf checkpoint, or (imported on the fly, see `hnf import`) an instant-ngp .ingp/.msgpack "
          "snapshot, a tiny-cuda-nn module state (with --config), an hnf-derivatives checkpoint, a torch.export "
-         ".pt2 or a TorchScript file. Omit it with --field.", show_default=False)]
+         ".pt2 or a TorchScript file, or a nerfstudio / sdfstudio SDF run (its folder, config.yml or a checkpoint "
+         "in it). Omit it with --field.", show_default=False)]
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="Imported fields: the tiny-cuda-nn JSON config "
                                                    "(encoding and network blocks) of a module state or "
                                                    "hnf-derivatives checkpoint.")]
@@ -83,9 +84,12 @@ TrustCodeOpt = Annotated[bool, typer.Option("--trust-file-code", help="Load a .p
                                             "members, compiled code, operators that touch files). This RUNS CODE "
                                             "FROM THE FILE: only for files you made or trust.")]
 
+StepOpt = Annotated[Optional[int], typer.Option("--step", help="nerfstudio / sdfstudio runs: the checkpoint of this "
+                                                "training step (default: the latest in nerfstudio_models/).")]
+
 
 def import_source(checkpoint: Path | None, config: Path | None, frame: str | None, frame_from_mesh: Path | None,
-                  field: str | None, trust_file_code: bool = False) -> tuple[Path, object]:
+                  field: str | None, trust_file_code: bool = False, step: int | None = None) -> tuple[Path, object]:
     """The field argument (a label named after the function with --field) and the
     :class:`~hnf_cli.interop.sources.SourceOptions` of the import options (None if none given)."""
     from hnf_cli.interop.sources import SourceOptions, parse_frame
@@ -94,8 +98,10 @@ def import_source(checkpoint: Path | None, config: Path | None, frame: str | Non
         raise HnfUsageError(f"give either a field file ({checkpoint}) or --field {field}, not both")
     if field is None and checkpoint is None:
         raise HnfUsageError("missing the field: pass a checkpoint or field file, or --field MODULE:FUNCTION")
+    if step is not None and (isinstance(step, bool) or step < 0):
+        raise HnfUsageError(f"--step must be a training step (0 or more), got {step}")
     options = SourceOptions(config=config, frame=parse_frame(frame), frame_from_mesh=frame_from_mesh, field=field,
-                            trust_code=trust_file_code)
+                            trust_code=trust_file_code, step=step)
     label = checkpoint if checkpoint is not None else Path(str(field).replace(":", "."))
     return label, (options if options.any or trust_file_code else None)
 

@@ -32,6 +32,7 @@ from hnf_cli.cli.options import (
     SeedOpt,
     ShardOpt,
     SigmaChoiceOpt,
+    StepOpt,
     TrustCodeOpt,
     WorkersOpt,
     import_source,
@@ -67,6 +68,7 @@ def normals(
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
     trust_file_code: TrustCodeOpt = False,
+    step: StepOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -84,7 +86,7 @@ def normals(
 
     options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, degree=degree,
                               samples=samples, seed=seed, chunk=chunk, max_memory_mb=max_memory)
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = query_normals(checkpoint, output, options=options, points=points, n=n, mesh=mesh, device=device,
                            compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source,
                            shard=shard, workers=workers, scheduler=scheduler)
@@ -118,6 +120,7 @@ def curvature(
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
     trust_file_code: TrustCodeOpt = False,
+    step: StepOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -136,7 +139,7 @@ def curvature(
 
     options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, seed=seed,
                               chunk=chunk, max_memory_mb=max_memory)
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = query_curvature(checkpoint, output, quantity=quantity, options=options, points=points, n=n, mesh=mesh,
                              device=device, compile_field=compile_field, force=force, colormap=not no_color,
                              reporter=ConsoleReporter(quiet), source=source, shard=shard, workers=workers,

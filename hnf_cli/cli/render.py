@@ -22,6 +22,7 @@ from hnf_cli.cli.options import (
     QuietOpt,
     SamplerOpt,
     SeedOpt,
+    StepOpt,
     TrustCodeOpt,
     import_source,
 )
@@ -78,6 +79,7 @@ def render(
     frame_from_mesh: FrameMeshOpt = None,
     field: FieldOpt = None,
     trust_file_code: TrustCodeOpt = False,
+    step: StepOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -89,7 +91,7 @@ def render(
     """
     from hnf_cli.jobs.render import render_field
 
-    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code)
+    checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = render_field(checkpoint, output, methods=methods, shade_mode=shade_mode, azimuth=azimuth,
                           elevation=elevation, distance=distance, fov=fov, resolution=resolution, up=up,
                           reference=reference, error_max=error_max, background=background, sigma=_sigma(sigma),

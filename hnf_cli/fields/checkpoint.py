@@ -38,10 +38,13 @@ from hnf_cli.io.atomic import atomic_output
 from hnf_cli.io.limits import check_allocation, check_torch_archive, memory_budget_bytes
 
 FORMAT_NAME = "hnf-field"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 """Newest checkpoint format read and written: version 2 added the tcnn layout (config keys of
-:data:`~hnf_cli.fields.config.TCNN_KEYS`); native fields are still written as version 1, so
+:data:`~hnf_cli.fields.config.TCNN_KEYS`), version 3 nerfstudio / sdfstudio SDF networks
+(``config["layout"] == "nerfstudio"``, :class:`~hnf_cli.fields.nerfstudio_sdf.NerfstudioSdfConfig`).
+Each file is written with the oldest version that holds its layout (native 1, tcnn 2), so
 older hnf versions keep reading them."""
+LAYOUT_VERSIONS = {"native": 1, "tcnn": 2, "nerfstudio": 3}
 
 
 @dataclass
@@ -68,7 +71,7 @@ class Checkpoint:
         state = {k: v.detach().cpu().contiguous() for k, v in self.field.state_dict().items()}
         return {
             "format": FORMAT_NAME,
-            "version": 1 if self.config.layout == "native" else FORMAT_VERSION,
+            "version": LAYOUT_VERSIONS[self.config.layout],
             "hnf_version": __version__,
             "config": self.config.to_dict(),
             "state_dict": state,
@@ -146,15 +149,15 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", *,
         raise HnfError(f"checkpoint {path} has format version {version}, newer than this hnf supports "
                        f"({FORMAT_VERSION}); upgrade hnf")
     try:
-        config = FieldConfig.from_dict(data["config"])
-        check_allocation(f"checkpoint {path}: field {_describe(config)}", field_memory_bytes(config), budget,
-                         "a corrupt or crafted config? "
-                         f"{recreate}, or raise the budget (HNF_MAX_MEMORY_MB, or --max-memory where a command has it)")
-        mismatch = weights_mismatch(data["state_dict"], parameter_shapes(config))
+        config, memory, shapes, build = _field_kind(data["config"])
+        check_allocation(f"checkpoint {path}: field {_describe(config)}", memory, budget, "a corrupt or crafted "
+                         f"config? {recreate}, or raise the budget (HNF_MAX_MEMORY_MB, or --max-memory where a command "
+                         "has it)")
+        mismatch = weights_mismatch(data["state_dict"], shapes(config))
         if mismatch:
             raise HnfError(f"checkpoint {path} is damaged: its weights do not match its field config "
                            f"({config.arch}: {mismatch}); {recreate}")
-        module = HybridField(config)
+        module = build(config)
         try:
             module.load_state_dict(data["state_dict"])
         except (RuntimeError, TypeError, AttributeError):
@@ -184,7 +187,24 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", *,
                       sha256=file_sha256(path))
 
 
-def _describe(config: FieldConfig) -> str:
+def _field_kind(config: Any) -> tuple[Any, int, Any, Any]:
+    """(config, bytes of its weights, its weight shapes (a function of the config), module
+    class) of a checkpoint's config dict: a hybrid field, or a nerfstudio SDF network (layout
+    ``nerfstudio``). The bytes come from the config alone, before anything is built."""
+    if isinstance(config, dict) and config.get("layout") == "nerfstudio":
+        from hnf_cli.fields.nerfstudio_sdf import NerfstudioSdf, NerfstudioSdfConfig, nerfstudio_parameter_shapes
+
+        settings = NerfstudioSdfConfig.from_dict(config)
+        shapes = nerfstudio_parameter_shapes(settings)
+        return settings, 4 * sum(s.numel() for s in shapes.values()), nerfstudio_parameter_shapes, NerfstudioSdf
+    settings = FieldConfig.from_dict(config)
+    return settings, field_memory_bytes(settings), parameter_shapes, HybridField
+
+
+def _describe(config: Any) -> str:
+    if config.layout == "nerfstudio":
+        return (f"nerfstudio SDF ({config.grid_type} grid {config.num_levels} levels x {config.features_per_level}, "
+                f"MLP {config.num_layers} x {config.hidden_dim})")
     if config.arch == "triplane":
         return f"triplane {config.max_res}^2 x {config.features}"
     size = f", 2^{config.log2_table_size} rows" if config.arch == "ngp" else ""

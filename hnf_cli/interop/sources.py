@@ -31,7 +31,8 @@ from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint, file_sha256, load_checkpoint
 from hnf_cli.io.limits import check_torch_archive, memory_budget_bytes
 
-FORMATS = ("hnf", "instant-ngp", "tcnn-state", "hnf-derivatives", "torch.export", "torchscript", "python")
+FORMATS = ("hnf", "instant-ngp", "tcnn-state", "hnf-derivatives", "torch.export", "torchscript", "nerfstudio",
+           "python")
 INSTANT_NGP_INFLATION = 0.005
 
 
@@ -50,11 +51,13 @@ class SourceOptions:
     trust_code: bool = False
     """``--trust-file-code``: load a ``.pt2`` / TorchScript file with torch's own loader even
     where hnf's audit refuses it (that loader can run code from the file)."""
+    step: int | None = None
+    """``--step N``: the checkpoint of a nerfstudio / sdfstudio run (default: the latest)."""
 
     @property
     def any(self) -> bool:
         """Whether an import option is given (``trust_code`` is not one: it changes no field)."""
-        return any(v is not None for v in (self.config, self.frame, self.frame_from_mesh, self.field))
+        return any(v is not None for v in (self.config, self.frame, self.frame_from_mesh, self.field, self.step))
 
 
 def parse_frame(text: str | None) -> tuple[float, float, float, float] | None:
@@ -89,7 +92,10 @@ def instant_ngp_frame(vertices: np.ndarray) -> tuple[list[float], float]:
 def detect_format(path: Path) -> str:
     """The format of ``path`` from its content: one of :data:`FORMATS` (``python`` excluded)."""
     from hnf_cli.interop.instant_ngp import snapshot_kind
+    from hnf_cli.interop.nerfstudio import is_run
 
+    if is_run(path):
+        return "nerfstudio"
     with open(path, "rb") as handle:
         head = handle.read(4)
     if snapshot_kind(head) is not None:
@@ -136,9 +142,13 @@ def load_source(path: str | Path | None, device: str | torch.device = "cpu", *,
     if path is None:
         raise HnfUsageError("no field given: pass a checkpoint or field file, or --field MODULE:FUNCTION")
     path = Path(path)
-    if not path.exists() or path.is_dir() or path.stat().st_size == 0:
+    from hnf_cli.interop.nerfstudio import is_run
+
+    if not is_run(path) and (not path.exists() or path.is_dir() or path.stat().st_size == 0):
         return load_checkpoint(path, device, max_memory_mb=max_memory_mb)  # its messages say what is wrong
     fmt = detect_format(path)
+    if options.step is not None and fmt != "nerfstudio":
+        raise HnfUsageError(f"--step picks the checkpoint of a nerfstudio / sdfstudio run; {path} is not one")
     if fmt == "torch.save":
         try:
             data = _torch_dict(path, max_memory_mb)
@@ -173,11 +183,15 @@ def load_source(path: str | Path | None, device: str | torch.device = "cpu", *,
 
 
 def _read(fmt: str, path: Path, data: Any, options: SourceOptions, max_memory_mb: float | None) -> Checkpoint:
-    from hnf_cli.interop import exported, instant_ngp, torch_state
+    from hnf_cli.interop import exported, instant_ngp, nerfstudio, torch_state
 
     if options.config is not None and fmt not in ("tcnn-state", "hnf-derivatives"):
         raise HnfUsageError(f"--config applies to tiny-cuda-nn module states; {path} is {fmt} and carries its "
                             "own architecture")
+    if fmt == "nerfstudio":
+        scene_frame = options.frame is not None or options.frame_from_mesh is not None
+        return nerfstudio.read_nerfstudio_run(path, step=options.step, scene_frame=scene_frame,
+                                              max_memory_mb=max_memory_mb)
     if fmt == "instant-ngp":
         return instant_ngp.read_instant_ngp(path, max_memory_mb)
     if fmt in ("torch.export", "torchscript"):
@@ -225,7 +239,8 @@ def _finish(ckpt: Checkpoint, path: Path | None, fmt: str, options: SourceOption
     if len(ckpt.center) != ckpt.config.dim:
         raise HnfUsageError(f"the frame has {len(ckpt.center)} offsets but the field is {ckpt.config.dim}D")
     ckpt = to_signed_cube(ckpt)
-    sha = file_sha256(path) if path is not None else None
+    hashed = ckpt.source.get("checkpoint", path) if fmt == "nerfstudio" else path  # a run: its weights file
+    sha = file_sha256(hashed) if hashed is not None else None
     origin = {"format": fmt, "path": None if path is None else str(path), "sha256": sha}
     ckpt.source = {**ckpt.source, **origin}
     ckpt.parent = dict(origin)

@@ -58,6 +58,13 @@ SILENT = Reporter()
 
 # --------------------------------------------------------------------------- checks
 
+def source_frame(ckpt: Any) -> dict[str, str]:
+    """``{"source_frame": ...}``: which frame an imported field's points are in, where its reader
+    says (a nerfstudio run: its scene frame or the data's original one), else ``{}``."""
+    frame = (getattr(ckpt, "source", None) or {}).get("frame")
+    return {"source_frame": str(frame)} if frame else {}
+
+
 NON_FINITE_REFUSED = 0.5
 """Share of points with NaN or infinite outputs above which a job refuses to write them."""
 

@@ -77,7 +77,8 @@ def import_field(source_path: str | Path | None, output: str | Path, *, source: 
         diff = float((back.normalized_field()(points) - ckpt.normalized_field()(points)).abs().max())
     report = {"output": str(output), "sha256": sha, "format": fmt, "source": ckpt.source.get("path"),
               "source_sha256": ckpt.source.get("sha256"), "layout": ckpt.config.layout,
-              "grid": ckpt.config.grid_type, "levels": ckpt.config.levels, "input_map": ckpt.config.input_map,
+              "grid": ckpt.config.grid_type, "levels": getattr(ckpt.config, "levels", None) or
+              getattr(ckpt.config, "num_levels", None), "input_map": getattr(ckpt.config, "input_map", "scene"),
               "frame": {"center": ckpt.center, "scale": ckpt.scale}, "max_abs_difference": diff,
               "checked_points": CHECK_POINTS}
     return ImportReport(output=output, sha256=sha, report=report)

@@ -35,6 +35,7 @@ from hnf_cli.jobs.common import (
     maybe_compiled,
     non_finite_rows,
     resolve_device,
+    source_frame,
 )
 from hnf_cli.methods import CURVATURE_METHODS, GRADIENT_METHODS, OperatorOptions
 
@@ -220,7 +221,7 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
                      **({"curvature_method": options.curvature_method} if options.curvature != "none" else {})},
         "device": str(torch_device), "frame": "source (mesh) frame; sigma and h in the normalised frame",
         "compiled": is_compiled(ckpt.field),
-        "compile_choice": "auto" if auto else "given", "non_finite_vertices": non_finite,
+        "compile_choice": "auto" if auto else "given", "non_finite_vertices": non_finite, **source_frame(ckpt),
     }
     if reference is not None:
         t0 = time.perf_counter()

@@ -26,6 +26,7 @@ from hnf_cli.jobs.common import (
     maybe_compiled,
     non_finite_rows,
     resolve_device,
+    source_frame,
     warn_if_other_mesh,
 )
 
@@ -153,6 +154,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         "device": str(torch_device), "compiled": is_compiled(ckpt.field),
         "seconds": seconds, "points_per_second": len(pts) / max(seconds, 1e-9),
         "gradient_norm": gradient_norm_stats(results["gradient"]), "non_finite_points": non_finite,
+        **source_frame(ckpt),
     }
     if choice is not None:
         report["sigma_selection"] = choice.report()
@@ -167,7 +169,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         report["value_stats"] = {"mean": float(finite.mean()) if len(finite) else float("nan"),
                                  "median": float(np.median(finite)) if len(finite) else float("nan"),
                                  "non_finite": int(len(value) - len(finite))}
-    attrs = output_attrs(kind, opts, ckpt.sha256, origin, quantity, choice)
+    attrs = output_attrs(kind, opts, ckpt.sha256, origin, quantity, choice, source_frame(ckpt))
     write_output(out, points=source_points, values=datasets, attrs=attrs, force=force,
                  color_by="auto" if colormap else None)
     if report_path is not None:

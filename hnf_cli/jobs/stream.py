@@ -192,6 +192,7 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
         compile_wanted,
         evaluations_per_point,
         resolve_device,
+        source_frame,
     )
     from hnf_cli.jobs.query import QueryReport, output_attrs
     from hnf_cli.query import query_points
@@ -225,7 +226,8 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
                        keep_uncertainty=Path(out).suffix.lower() in (".h5", ".hdf5", ".zarr"))
         if workers is None and scheduler is None:
             _CHECKPOINTS[(job.checkpoint, job.sha256, job.device, job.compiled)] = _compiled(ckpt, job)
-        rows = {"shard": f"{shard[0]}/{shard[1]}", "first_index": lo, "total_points": source.n} if shard else None
+        rows = {"shard": f"{shard[0]}/{shard[1]}", "first_index": lo, "total_points": source.n} if shard else {}
+        rows = {**rows, **source_frame(ckpt)} or None
         attrs = output_attrs(kind, opts, ckpt.sha256, source.origin, quantity, choice, rows)
         grad, value = RunningStats(), RunningStats()
         non_finite = [0]
@@ -257,7 +259,7 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
         "points": hi - lo, "points_from": source.origin, **({"quantity": quantity} if quantity else {}),
         "settings": opts.to_attrs(), "device": str(torch_device), "compiled": job.compiled,
         "seconds": seconds, "points_per_second": (hi - lo) / max(seconds, 1e-9),
-        "gradient_norm": grad.summary(), "non_finite_points": non_finite[0],
+        "gradient_norm": grad.summary(), "non_finite_points": non_finite[0], **source_frame(ckpt),
         "streamed": {"input_streamed": source.streamed, "block": block, "blocks": len(ranges),
                      **({"shard": f"{shard[0]}/{shard[1]}", "rows": [lo, hi], "total_points": source.n}
                         if shard is not None else {}), **engine},
