@@ -224,16 +224,20 @@ THREADS ?=
 HNF     := $(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/hnf
 SHAPES  := $(basename $(notdir $(wildcard $(MESHES)/*.obj)))
 T1      := $(RUNS)/table1-$(ARCH)$(if $(FULL),-full,)
+# the paper's samples for every fit of Table 1 (i.i.d. Gaussian, k = 256), whatever hnf's defaults are
+PAPER_SAMPLES := --sampler iid --k 256
 ifeq ($(FULL),1)
 TRAIN_OPTS := --steps 10000
-SWEEP_OPTS := --eval-points 16384 --fine 20
-AUX_SWEEP  := --eval-points 16384 --fine 20
-EVAL_OPTS  := --eval-points 262144 --mc-resolution 256
+SWEEP_OPTS := --eval-points 16384 --fine 20 $(PAPER_SAMPLES)
+AUX_SWEEP  := --eval-points 16384 --fine 20 $(PAPER_SAMPLES)
+EVAL_OPTS  := --eval-points 262144 --mc-resolution 256 $(PAPER_SAMPLES)
+T1_SETTINGS := full: 10^4 training steps, sweeps of 16384 points with 20 fine values, 256^3 marching cubes
 else
 TRAIN_OPTS :=
-SWEEP_OPTS := --eval-points 2048 --fine 8
-AUX_SWEEP  := --eval-points 1024 --fine 0
-EVAL_OPTS  := --eval-points 8192 --mc-resolution 128
+SWEEP_OPTS := --eval-points 2048 --fine 8 $(PAPER_SAMPLES)
+AUX_SWEEP  := --eval-points 1024 --fine 0 $(PAPER_SAMPLES)
+EVAL_OPTS  := --eval-points 8192 --mc-resolution 128 $(PAPER_SAMPLES)
+T1_SETTINGS := light: 1000 training steps, sweeps of 2048 points with 8 fine values (GAD, SFD_256: 1024, coarse only)
 endif
 
 # ENGINE=dask: the missing fields are trained first as one `hnf batch` (Dask tasks on a local
@@ -259,7 +263,7 @@ table1-dask-train:
 .PRECIOUS: $(T1)/%.ckpt
 
 $(T1)/table1.md: $(SHAPES:%=$(T1)/%.eval.json)
-	$(BIN)/python benchmarks/tables.py table1 $@ $^
+	$(BIN)/python benchmarks/tables.py table1 $@ $^ --arch $(ARCH) --settings "$(T1_SETTINGS)"
 
 $(T1)/%.ckpt: | $(MESHES)/%.obj
 	@mkdir -p $(T1)
@@ -306,14 +310,18 @@ TABLE2_ARCHS  ?= ngp dense
 PRE_FIELDS    ?=
 T2      := $(RUNS)/table2-$(ARCH)$(if $(FULL),-full,)
 T2_VARIANTS ?= pre eikonal fd-eikonal ft-fd ft-polyfit
+# polynomial-fit targets: the paper's i.i.d. k = 256 in the full run; the light run pins the samples
+# its documented numbers were measured with (shared k = 64, hnf finetune's default of 2026-12-18)
 ifeq ($(FULL),1)
-FT_POLY_OPTS := --steps 4000 --sigmas 1e-3,6e-3 --pool-size 262144 --k 256
+FT_POLY_OPTS := --steps 4000 --sigmas 1e-3,6e-3 --pool-size 262144 --sampler iid --k 256
 FT_FD_OPTS   := --steps 4000 --hs 0.0625,0.03125,0.015625,0.0078125,0.00390625 --pool-size 262144
 T2_EVAL_OPTS := --eval-points 262144 --mc-resolution 256
+T2_SETTINGS  := full: the paper's ensembles, 4000 steps, polyfit targets iid k 256
 else
-FT_POLY_OPTS :=
+FT_POLY_OPTS := --sampler shared --k 64
 FT_FD_OPTS   := --hs 0.015625
 T2_EVAL_OPTS := --eval-points 8192 --mc-resolution 128
+T2_SETTINGS  := light: hnf finetune's 600 steps, polyfit targets shared k 64, 8192 evaluation points
 endif
 
 table2:
@@ -330,7 +338,7 @@ table2-arch: $(T2)/table2.md
 .PRECIOUS: $(T2)/%.pre.ckpt $(T2)/%.eikonal.ckpt $(T2)/%.fd-eikonal.ckpt $(T2)/%.ft-polyfit.ckpt $(T2)/%.ft-fd.ckpt
 
 $(T2)/table2.md: $(foreach s,$(TABLE2_SHAPES),$(T2_VARIANTS:%=$(T2)/$(s).%.eval.json))
-	$(BIN)/python benchmarks/tables.py table2 $@ $(T2) $(TABLE2_SHAPES)
+	$(BIN)/python benchmarks/tables.py table2 $@ $(T2) $(TABLE2_SHAPES) --arch $(ARCH) --settings "$(T2_SETTINGS)"
 
 ifeq ($(PRE_FIELDS),)
 $(T2)/%.pre.ckpt: | $(MESHES)/%.obj

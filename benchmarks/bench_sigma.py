@@ -43,7 +43,7 @@ SHAPES = ("bunny", "cow", "fandisk", "hand", "homer", "nefertiti", "rocker-arm",
 def _truth(ckpt, name: str, mesh_dir: Path, eval_points: int):
     """Points (E, 3) in the field's frame, unit normals (E, 3) and mean curvature (E,) (field frame)."""
     if name == "torus":
-        from hnf_cli.fields.level_set import sample_zero_level_set
+        from hnf_cli.geometry.level_set import sample_zero_level_set
         from hnf_cli.geometry.shapes import make_shape
 
         shape = make_shape(ckpt.source["shape"], **ckpt.source.get("params", {}))

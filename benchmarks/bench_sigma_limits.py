@@ -62,7 +62,7 @@ def harvest(ckpt_path: Path, mesh: Path, points_seed: int, selection_seed: int, 
     """Unit normals on :data:`LADDER` at the truth points and the selection points (and their rays)."""
     from hnf_cli.evaluation.ground_truth import ground_truth_at_points, load_mesh_arrays
     from hnf_cli.fields.checkpoint import load_checkpoint
-    from hnf_cli.fields.level_set import sample_zero_level_set
+    from hnf_cli.geometry.level_set import sample_zero_level_set
     from hnf_cli.jobs.common import SILENT, load_truth
     from hnf_cli.operators.polyfit_stats import polyfit_with_uncertainty
 

@@ -13,10 +13,14 @@ __all__ = ["__version__", "load_field", "load_checkpoint", "FieldConfig", "Hybri
 
 def __getattr__(name: str):
     # Lazy imports keep `hnf --help` and `import hnf_cli` fast (torch loads on first use).
-    if name in ("load_field", "load_checkpoint"):
-        from hnf_cli.fields import checkpoint
+    if name == "load_field":
+        from hnf_cli.interop.sources import load_field
 
-        return getattr(checkpoint, name)
+        return load_field
+    if name == "load_checkpoint":
+        from hnf_cli.fields.checkpoint import load_checkpoint
+
+        return load_checkpoint
     if name == "FieldConfig":
         from hnf_cli.fields.config import FieldConfig
 

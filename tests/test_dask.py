@@ -86,7 +86,7 @@ class _KillOneWorker(Reporter):
 
 def test_a_killed_worker_has_its_blocks_rerun_and_the_output_is_identical(setup, cluster):
     from hnf_cli.jobs.query import query_normals
-    from hnf_cli.query import OperatorOptions
+    from hnf_cli.point_queries import OperatorOptions
 
     tf, folder = setup
     opts = OperatorOptions(k=32, chunk=64)

@@ -38,8 +38,8 @@ from tests import fault_driver  # noqa: E402
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals, fork and pseudo-terminals")
 
 PRELOAD = ["torch", "torch.optim", "torch._dynamo", "numpy", "h5py", "trimesh", "scipy.spatial",
-           "point_cloud_utils", "hnf_cli.cli", "hnf_cli.jobs.common", "hnf_cli.query", "hnf_cli.fields.checkpoint",
-           "hnf_cli.training.train",
+           "point_cloud_utils", "hnf_cli.cli", "hnf_cli.jobs.common", "hnf_cli.point_queries",
+           "hnf_cli.fields.checkpoint", "hnf_cli.training.train",
            "hnf_cli.training.finetune", "hnf_cli.training.data", "hnf_cli.training.losses", "hnf_cli.operators",
            "hnf_cli.evaluation.evaluate", "hnf_cli.evaluation.ground_truth", "tests.fault_driver"]
 """Imported once by the forkserver (a missing one is skipped), not by every child: torch._dynamo

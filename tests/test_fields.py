@@ -131,7 +131,7 @@ def _sphere_sdf(x: torch.Tensor) -> torch.Tensor:
 def test_level_set_sampling_reaches_large_counts():
     """Many more points than 20 candidate batches yield (the `hnf normals --n 65536`
     failure on the bunny): the search goes on while the surface keeps yielding."""
-    from hnf_cli.fields.level_set import sample_zero_level_set
+    from hnf_cli.geometry.level_set import sample_zero_level_set
 
     # a sphere of radius 0.5 yields ~1.6% of 1024 candidates per batch: 2000 points need ~125 batches
     pts = sample_zero_level_set(_sphere_sdf, 2000, batch=1024, seed=3)
@@ -143,7 +143,7 @@ def test_level_set_sampling_reaches_large_counts():
 
 def test_level_set_sampling_refuses_a_field_without_surface():
     from hnf_cli.errors import HnfError
-    from hnf_cli.fields.level_set import sample_zero_level_set
+    from hnf_cli.geometry.level_set import sample_zero_level_set
 
     with pytest.raises(HnfError, match="zero level set"):
         sample_zero_level_set(lambda x: x.norm(dim=-1) + 1.0, 10, batch=256)

@@ -13,7 +13,7 @@ import torch
 from hnf_cli.errors import HnfError
 from hnf_cli.geometry.shapes import Torus, sample_shape_surface
 from hnf_cli.interop.sources import SourceOptions, detect_format, load_source
-from hnf_cli.query import OperatorOptions, compute_normals
+from hnf_cli.point_queries import OperatorOptions, compute_normals
 from tests.tcnn_reference import reference_encoding, reference_mlp
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from hnf_cli import jobs
 from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
-from hnf_cli.query import OperatorOptions
+from hnf_cli.point_queries import OperatorOptions
 
 FAST = dict(steps=2, pool_size=256, batch=64, log2_table_size=10)
 

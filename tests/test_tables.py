@@ -79,3 +79,32 @@ def test_table2_checks_each_target():
     assert "- cow: angle ratio 0.40, Chamfer +3.0 %, F-score -2.00 points, FD targets 3.50 deg, 400 s -> " \
            "MISSED: angle, Chamfer, F-score, polyfit < FD, time" in text
     assert "All targets met on 1 of 2 shapes." in text
+
+
+def test_side_by_side_tables_put_the_papers_rows_beside_hnfs(tmp_path):
+    from hnf_cli.evaluation.paper_tables import PAPER_TABLE1, table1_side_by_side, table2_side_by_side
+
+    reports = [_report(7.0, 1.2, 0.8, 0.4, 0.3), _report(5.0, 2.0, 2.5, 0.5, 0.6)]
+    text = table1_side_by_side(reports, ["bunny", "cow"], "ngp", "light")
+    lines = text.splitlines()
+    assert "| AD | paper | 0.210 | 12.40 | 1.58 | 6.12 | - |" in lines
+    assert "| AD | hnf | 0.100 | 6.00 | 94.00 | 97.00 | - |" in lines  # the means of the two reports
+    assert "| Ours (polyfit) | paper | 0.050 | 2.80 | 42.92 | 67.90 | 0.89 |" in lines
+    assert "| Ours (polyfit) | hnf | 0.028 | 1.65 | 98.35 | 99.17 | 0.45 |" in lines
+    assert "| bunny | Ours (polyfit) | paper | 0.020 | 1.26 | 67.98 | 88.39 | 0.72 |" in lines  # the appendix row
+    assert "cow |" not in text.split("The shapes in both")[1]
+    assert set(PAPER_TABLE1) == {"ngp", "dense", "triplane"}
+    evals = {"bunny": {"pre": _ad_report(6.0, 1.00e-2, 0.700), "ft-polyfit": _ad_report(1.5, 1.015e-2, 0.695)}}
+    text2 = table2_side_by_side(evals, "dense", "light")
+    assert "| - (pre-trained) | paper | 0.110 | 6.56 | 11.42 | 29.37 | 9.26e-04 | 89.83 |" in text2
+    assert "| Ours (polyfit) | hnf (1 shapes) | 0.025 | 1.50 | 50.00 | 70.00 | 1.01e-02 | 69.50 |" in text2
+    # the make step writes them into its table and draws the angles beside the paper's means
+    paths = []
+    for name, rep in zip(("bunny", "cow"), reports):
+        path = tmp_path / f"{name}.eval.json"
+        path.write_text(json.dumps(rep))
+        paths.append(str(path))
+    assert main(["table1", str(tmp_path / "t.md"), *paths, "--arch", "ngp", "--settings", "light run"]) == 0
+    written = (tmp_path / "t.md").read_text()
+    assert "## Beside the paper: Table 1, Instant NGP" in written and "light run; 100 evaluation points" in written
+    assert (tmp_path / "t-angles.png").stat().st_size > 1000

@@ -82,7 +82,7 @@ def normals(
     Example: `hnf normals bunny.ckpt --sigma 1e-2 -o bunny-normals.ply`.
     """
     from hnf_cli.jobs.query import query_normals
-    from hnf_cli.query import OperatorOptions
+    from hnf_cli.point_queries import OperatorOptions
 
     options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, degree=degree,
                               samples=samples, seed=seed, chunk=chunk, max_memory_mb=max_memory)
@@ -135,7 +135,7 @@ def curvature(
     has mean curvature +1/r. Values are in the mesh's units (1/length).
     """
     from hnf_cli.jobs.query import query_curvature
-    from hnf_cli.query import OperatorOptions
+    from hnf_cli.point_queries import OperatorOptions
 
     options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, seed=seed,
                               chunk=chunk, max_memory_mb=max_memory)

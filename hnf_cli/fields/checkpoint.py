@@ -235,19 +235,3 @@ def _reason(exc: BaseException) -> str:
     """The first line of an exception's message (at most 160 characters), or its type."""
     lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
     return lines[0][:160] if lines else type(exc).__name__
-
-
-def load_field(path: str | Path, device: str | torch.device = "cpu", **source: Any) -> NormalizedField:
-    """Load a checkpoint, or any field source hnf imports (an instant-ngp snapshot, a
-    torch.export program, ...: :func:`hnf_cli.interop.sources.load_source`, whose
-    :class:`~hnf_cli.interop.sources.SourceOptions` are the keywords), and return the field
-    in the original mesh frame and units.
-
-    >>> field = load_field("bunny.ckpt")          # doctest: +SKIP
-    >>> sdf = field(torch.tensor([[0.0, 0.1, 0.0]]))  # signed distance, mesh units
-    >>> ngp = load_field("bunny.ingp", frame=(0.5, -1.0, -1.0, -1.0))  # doctest: +SKIP
-    """
-    from hnf_cli.interop.sources import SourceOptions, load_source
-
-    ckpt = load_source(path, device, options=SourceOptions(**source))
-    return ckpt.normalized_field().to(device).eval()

@@ -182,6 +182,20 @@ def load_source(path: str | Path | None, device: str | torch.device = "cpu", *,
     return _finish(ckpt, path, fmt, options, device)
 
 
+def load_field(path: str | Path, device: str | torch.device = "cpu", **source: Any) -> Any:
+    """Load a checkpoint, or any field source hnf imports (an instant-ngp snapshot, a
+    torch.export program, a nerfstudio run, ...: :func:`load_source`, whose
+    :class:`SourceOptions` are the keywords), and return the field in the original mesh
+    frame and units, as a torch module ``(N, 3) -> (N,)``.
+
+    >>> field = load_field("bunny.ckpt")          # doctest: +SKIP
+    >>> sdf = field(torch.tensor([[0.0, 0.1, 0.0]]))  # signed distance, mesh units
+    >>> ngp = load_field("bunny.ingp", frame=(0.5, -1.0, -1.0, -1.0))  # doctest: +SKIP
+    """
+    ckpt = load_source(path, device, options=SourceOptions(**source))
+    return ckpt.normalized_field().to(device).eval()
+
+
 def _read(fmt: str, path: Path, data: Any, options: SourceOptions, max_memory_mb: float | None) -> Checkpoint:
     from hnf_cli.interop import exported, instant_ngp, nerfstudio, torch_state
 

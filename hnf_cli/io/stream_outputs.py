@@ -243,7 +243,7 @@ def read_output(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
 def _ordered(cols: dict[str, Any]) -> dict[str, Any]:
     """Columns in the order the query jobs write them (stores list them by name): points, the
     curvature value, normals, sdf, then any other."""
-    from hnf_cli.query import QUANTITY_DATASET
+    from hnf_cli.point_queries import QUANTITY_DATASET
 
     rank = {"points": 0, **{name: 1 for name in QUANTITY_DATASET.values()}, "normals": 2, "sdf": 3}
     return dict(sorted(cols.items(), key=lambda item: (rank.get(item[0], 4), item[0])))

@@ -65,7 +65,7 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
     from hnf_cli.io.atomic import atomic_output
     from hnf_cli.io.outputs import write_json_report
     from hnf_cli.methods import check_fit_k, check_length
-    from hnf_cli.query import OperatorOptions, check_options
+    from hnf_cli.point_queries import OperatorOptions, check_options
 
     checkpoint, mesh = Path(checkpoint), Path(mesh)
     method_list = _names(methods, NORMAL_METHODS)
@@ -165,7 +165,7 @@ def sweep_sigma(checkpoint: str | Path, mesh: str | Path | None = None, *, targe
     from hnf_cli.io.atomic import atomic_output
     from hnf_cli.io.outputs import write_json_report
     from hnf_cli.methods import SWEPT_NORMAL_METHODS, check_fit_k
-    from hnf_cli.query import OperatorOptions, check_options
+    from hnf_cli.point_queries import OperatorOptions, check_options
 
     checkpoint = Path(checkpoint)
     mesh = Path(mesh) if mesh is not None else None
@@ -231,7 +231,7 @@ def _criterion(ckpt: Any, target: str, method: str, k: int, sampler: str, degree
                reporter: Reporter) -> Any:
     """The ``--sigma auto`` criterion's curve and choice on a loaded checkpoint (cached)."""
     from hnf_cli.jobs.common import choose_sigma
-    from hnf_cli.query import OperatorOptions
+    from hnf_cli.point_queries import OperatorOptions
 
     opts = OperatorOptions(method=method, k=k, sampler=sampler, degree=degree, seed=seed, sigma_mode="auto")
     return choose_sigma(ckpt, opts, target, reporter, device)[1]

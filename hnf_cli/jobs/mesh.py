@@ -105,7 +105,7 @@ class MeshReport:
 def check_mesh_options(options: MeshOptions, budget_bytes: int | None = None) -> MeshOptions:
     """Refuse bad values before any work (usage errors, exit 2)."""
     from hnf_cli.geometry.extraction import check_resolution
-    from hnf_cli.query import check_options
+    from hnf_cli.point_queries import check_options
 
     check_resolution(options.resolution, budget_bytes)
     if options.normals not in MESH_NORMALS:
@@ -240,7 +240,7 @@ def _vertex_derivatives(ckpt: Any, vertices: np.ndarray, options: MeshOptions, d
     """Operator normals and the curvature at the vertices (normalised frame in, source units out)."""
     import torch
 
-    from hnf_cli.query import QUANTITY_DATASET, compute_curvature, compute_normals, to_source_frame
+    from hnf_cli.point_queries import QUANTITY_DATASET, compute_curvature, compute_normals, to_source_frame
 
     points = torch.from_numpy(vertices).float().to(device)
     timing: dict[str, float] = {}

@@ -55,7 +55,7 @@ def query_normals(checkpoint: str | Path, output: str | None = None, *, options:
                   source: Any = None, shard: str | None = None, workers: int | None = None,
                   scheduler: str | None = None) -> QueryReport:
     """Normals of a checkpoint's field at ``points`` (a file, mesh frame) or ``n`` points on its zero
-    level set, by ``options`` (:class:`~hnf_cli.query.OperatorOptions`; lengths in the normalised frame).
+    level set, by ``options`` (:class:`~hnf_cli.point_queries.OperatorOptions`; lengths in the normalised frame).
 
     ``shard`` (``"I/N"``), ``workers`` (a local Dask cluster) or ``scheduler`` (a Dask address),
     or an HDF5 / Zarr / ``.npy`` points file into such an output, run block by block
@@ -85,7 +85,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     from hnf_cli.interop.sources import load_source
     from hnf_cli.io.atomic import check_output_path
     from hnf_cli.io.outputs import write_json_report, write_output
-    from hnf_cli.query import (
+    from hnf_cli.point_queries import (
         OperatorOptions,
         analytic_accuracy,
         check_options,

@@ -151,7 +151,7 @@ def compute_block(job: BlockJob, start: int, points: np.ndarray) -> BlockResult:
 
     from hnf_cli.io.points import check_in_domain
     from hnf_cli.jobs.common import non_finite_rows
-    from hnf_cli.query import compute_curvature, compute_normals, to_source_frame
+    from hnf_cli.point_queries import compute_curvature, compute_normals, to_source_frame
 
     started = time.perf_counter()
     ckpt = _checkpoint(job)
@@ -195,7 +195,7 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
         source_frame,
     )
     from hnf_cli.jobs.query import QueryReport, output_attrs
-    from hnf_cli.query import query_points
+    from hnf_cli.point_queries import query_points
 
     pin_mmap_threshold()  # peak RSS independent of the number of blocks
     if opts.sigma_mode == "adaptive":

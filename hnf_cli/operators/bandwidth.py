@@ -210,7 +210,7 @@ def _criterion_name(target: str) -> str:
 
 
 def _selection_points(field: Field, count: int, dim: int, seed: int, device: torch.device) -> torch.Tensor:
-    from hnf_cli.fields.level_set import sample_zero_level_set
+    from hnf_cli.geometry.level_set import sample_zero_level_set
 
     try:
         return sample_zero_level_set(field, count, dim=dim, seed=seed, device=device)
@@ -428,11 +428,11 @@ def sigma_at(choice: SigmaChoice, points: torch.Tensor, neighbours: int = 8) -> 
 
 
 def sigma_cache_dir() -> Path:
-    """Folder of cached choices: ``sigma`` beside the ground-truth cache
-    (:func:`hnf_cli.evaluation.ground_truth.default_cache_dir`)."""
-    from hnf_cli.evaluation.ground_truth import default_cache_dir
+    """Folder of cached choices: ``sigma`` under the hnf cache root
+    (:func:`hnf_cli.io.cache.cache_root`), beside the ground-truth cache."""
+    from hnf_cli.io.cache import cache_root
 
-    return default_cache_dir().parent / "sigma"
+    return cache_root() / "sigma"
 
 
 def _to_json(choice: SigmaChoice) -> dict[str, Any]:

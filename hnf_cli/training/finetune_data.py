@@ -15,7 +15,7 @@ import torch
 
 from hnf_cli.errors import HnfUsageError
 from hnf_cli.evaluation.metrics import normal_metrics
-from hnf_cli.fields.level_set import sample_zero_level_set
+from hnf_cli.geometry.level_set import sample_zero_level_set
 from hnf_cli.geometry.sdf_samples import NEAR_SURFACE_STD, mix_counts
 from hnf_cli.operators import autodiff_gradient, finite_difference_gradient, polyfit_gradient
 

@@ -20,7 +20,7 @@ import torch
 
 from hnf_cli.errors import HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint
-from hnf_cli.fields.level_set import sample_zero_level_set
+from hnf_cli.geometry.level_set import sample_zero_level_set
 from hnf_cli.io.points import check_in_domain, read_points
 from hnf_cli.methods import MIN_LENGTH, OperatorOptions, check_degree, check_length
 from hnf_cli.operators import CURVATURE_METHODS, CURVATURE_QUANTITIES, GRADIENT_METHODS, curvature, gradient
