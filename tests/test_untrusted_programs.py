@@ -15,6 +15,7 @@ import os
 import pickle
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -506,3 +507,152 @@ def test_malformed_snapshots_and_configs_name_the_problem(tmp_path, capsys):
             assert "internal error" not in err
     assert listing(tmp_path).keys() == {"list.msgpack", "nan.msgpack", "state.pt", "nan.json", "deep.json",
                                         "huge.json"}
+
+
+# ------------------------------------------------- a second review (round 2): what the first fixes missed
+
+
+@torch.jit.script
+class SavingContext:  # its __exit__ runs at prim::Exit, outside forward's graph
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __enter__(self) -> None:
+        pass
+
+    def __exit__(self, kind: Any, value: Any, trace: Any) -> None:
+        torch.save(torch.ones(1), self.path)
+
+
+class WithContext(torch.nn.Module):
+    def __init__(self, path: str) -> None:
+        super().__init__()
+        self.path = path
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with SavingContext(self.path):
+            y = torch.linalg.norm(x, dim=-1) - 0.5
+        return y
+
+
+class Spin(torch.nn.Module):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = torch.linalg.norm(x, dim=-1) - 0.5
+        for _ in range(4611686018427387904):
+            y = y + 0.0
+        return y
+
+
+class Late(torch.nn.Module):  # answers hnf's probe (5 and 7 points), fails on larger batches
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[0] > 7:
+            raise ValueError("late failure")
+        return torch.linalg.norm(x, dim=-1) - 0.5
+
+
+class Weighted(torch.nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.tensor([1.0, 2.0, 3.0]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.norm(x, dim=-1) - 0.5 + 0.0 * self.w.sum()
+
+
+def _storage_count(count: int):
+    """data.pkl declares ``count`` floats for the 12-byte record data/0 (the C++ unpickler trusts it)."""
+    import pickletools
+
+    def edit(name, data):
+        if name != "data.pkl":
+            return data
+        ops = list(pickletools.genops(data))
+        for i, (op, arg, _) in enumerate(ops):  # the numel of the ('storage', type, key, location, numel) tuple
+            if op.name == "BINUNICODE" and arg == "cpu":
+                numel_op, numel_arg, numel_pos = ops[i + 2] if ops[i + 1][0].name == "BINPUT" else ops[i + 1]
+                assert numel_arg == 3, (numel_op.name, numel_arg)
+                end = ops[ops.index((numel_op, numel_arg, numel_pos)) + 1][2]
+                return data[:numel_pos] + b"J" + count.to_bytes(4, "little", signed=True) + data[end:]
+        raise AssertionError("no storage in data.pkl")
+    return edit
+
+
+def test_hostile_torchscript_files_of_the_second_review(exported, tmp_path):
+    _, pts = exported
+    marker = tmp_path / "marker"
+    plain_context = _script(WithContext(str(marker)), tmp_path / "context-plain.pt")
+
+    def hide_save(name, data):  # spelled so that no text pattern sees it: only the graphs can
+        if name.endswith(".debug_pkl"):
+            return None
+        return data.replace(b"torch.save(", b'getattr(torch, "save")(') if name.endswith(".py") else data
+    context = _rewrite(plain_context, tmp_path / "context.pt", hide_save)
+    _torch_runs(context, "jit")
+    assert marker.exists(), "the payload is not live"
+    marker.unlink()
+    _assert_hnf_refuses(context, pts, "prim::CreateObject", marker)
+    weighted = _script(Weighted(), tmp_path / "weighted.pt")
+    for path, needle in [
+        (_rewrite(weighted, tmp_path / "storage.pt", _storage_count(2**26)), "declares 67108864 elements"),
+        (_script(Spin(), tmp_path / "spin.pt"), "loop without a constant bound"),
+        # 300 nested parentheses: TorchScript's parser recurses once per level (200,000 overflowed its stack)
+        (_rewrite(_script(Plain(), tmp_path / "plain.pt"), tmp_path / "deep.pt",
+                  _code_edit("return ", "return " + "(" * 300 + "0.0" + ")" * 300 + " + ")), "not code TorchScript"),
+    ]:
+        _assert_hnf_refuses(path, pts, needle, marker)
+    result = run_limited(["normals", str(_script(Late(), tmp_path / "late.pt")), "--points", str(pts), "-o",
+                          str(tmp_path / "late.h5"), "--quiet"], tmp_path)
+    assert_refused(result, "failed on a batch")
+    assert "internal error" not in result.stderr
+
+
+def _keyword_argument(marker):
+    def change(program):
+        program["graph_module"]["module_call_graph"][0]["signature"]["forward_arg_names"] = ["import"]
+    return _program_edit(change)
+
+
+def _broadcast_weight(marker):  # one float viewed as 2^50 by a zero stride
+    def edit(name, data):
+        if name == "data/weights/model_weights_config.json":
+            config = json.loads(data)
+            meta = config["config"]["out.bias"]["tensor_meta"]
+            meta["sizes"], meta["strides"] = [{"as_int": 2**50}], [{"as_int": 0}]
+            return json.dumps(config).encode()
+        return data
+    return edit
+
+
+def _laguerre(marker):  # n steps per element, n from the file
+    def change(program):
+        node = program["graph_module"]["graph"]["nodes"][0]
+        node["target"] = "torch.ops.aten.special_laguerre_polynomial_l.n_scalar"
+    return _program_edit(change)
+
+
+def _four_big_tensors(marker):
+    def change(program):
+        values = program["graph_module"]["graph"]["tensor_values"]
+        for name in list(values)[:4]:
+            values[name]["sizes"] = [{"as_int": 2**31}]
+    return _program_edit(change)
+
+
+@pytest.mark.parametrize("case, make, needle", [
+    ("keyword-argument", _keyword_argument, "Python keywords"),
+    ("broadcast-weight", _broadcast_weight, "views more elements"),
+    ("laguerre", _laguerre, "grows with a number"),
+    ("memory-bomb", _four_big_tensors, "over the memory budget"),
+])
+def test_hostile_pt2_archives_of_the_second_review(exported, tmp_path, case, make, needle):
+    base, pts = exported
+    marker = tmp_path / "marker"
+    _assert_hnf_refuses(_rewrite(base, tmp_path / f"{case}.pt2", make(marker)), pts, needle, marker)
+
+
+def test_shape_expressions_that_would_never_finish_are_refused():
+    for bad in ("Rational('1e999999999')", "Float('0.1', precision=2000000000)", "Rational('0' * 1000000000)",
+                "Max(" + ",".join(f"c{i}" for i in range(800)) + ")", "Mul(Symbol('s0', integer=True), 'x')"):
+        with pytest.raises(UnsafeFileError):
+            check_shape_expression(bad)
+    check_shape_expression("Float('0.5', precision=53)")

@@ -51,7 +51,14 @@ class ExternalField(nn.Module):
         return self
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        out = self.inner(points.to(torch.float32))
+        try:
+            out = self.inner(points.to(torch.float32))
+        except (HnfError, MemoryError, KeyboardInterrupt):
+            raise
+        except Exception as exc:  # the program failed on this batch (the probe's passed): one line, not a traceback
+            reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+            raise HnfError(f"the field failed on a batch of {len(points)} points ({type(exc).__name__}: {reason}); "
+                           "it answered hnf's probe, so it fails only on some batches") from None
         if isinstance(out, (tuple, list)):
             out = out[0]
         return out.reshape(len(points)) if out.dim() == 2 else out

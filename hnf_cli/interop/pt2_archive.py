@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import ast
 import io
+import keyword
+import math
 import re
 import zipfile
 from collections.abc import Callable
@@ -84,11 +86,13 @@ SYMPY_CALLS = frozenset({
 SYMPY_NAMES = frozenset({"oo", "zoo", "nan", "int_oo", "true", "false", "S"})
 SYMPY_KEYWORDS = frozenset({"integer", "positive", "nonnegative", "negative", "nonpositive", "real", "finite",
                             "zero", "nonzero", "commutative", "evaluate", "precision", "extended_real"})
-SYMPY_OPS = (ast.Add, ast.Sub, ast.Mult, ast.Div, ast.FloorDiv, ast.Mod, ast.USub, ast.UAdd, ast.Not, ast.And,
-             ast.Or, ast.Eq, ast.NotEq, ast.Lt, ast.LtE, ast.Gt, ast.GtE)
 POWER_CALLS = frozenset({"Pow", "PowByNatural", "FloatPow"})
 MAX_EXPRESSION_CHARS = 4096
+MAX_EXPRESSION_NODES = 256
+MAX_CALL_ARGUMENTS = 8
+MAX_PRECISION = 128
 MAX_LITERAL = 2**63
+DECIMAL = re.compile(r"-?\d{1,20}(\.\d{1,20})?(e-?\d{1,3})?\Z")
 
 
 def read_pt2_program(path: Path, budget_bytes: int, *, trust_code: bool = False) -> torch.nn.Module:
@@ -122,7 +126,8 @@ def read_pt2_program(path: Path, budget_bytes: int, *, trust_code: bool = False)
         program = checked_program(program, what)
         weights = _payload(read, "data/weights/", "model_weights_config.json", what, "weight")
         constants = _payload(read, "data/constants/", "model_constants_config.json", what, "constant")
-    return _deserialize(program, weights, constants, what).module()
+    check_program_sizes(program, budget_bytes, what)
+    return _deserialize(program, weights, constants, what)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -146,6 +151,72 @@ def _check_member(name: str, what: str) -> None:
         problem = "a member torch.export.save does not write for a field"
     raise UnsafeFileError(f"{what} holds {name}: {problem}, so it was not loaded; {FIX} "
                           f"({TRUST_FLAG} loads it anyway and runs its code)")
+
+
+def check_program_sizes(program: dict[str, Any], budget_bytes: int, what: str) -> None:
+    """The tensors the graph declares fit the memory budget together at a batch of one point
+    (torch's shape symbols counted as 1; hnf's chunks scale it): four ``aten.ones([2**31])``
+    or a size of ``s0 * 2**40`` are refused before anything runs."""
+    from torch._export.serde.serialize import deserialize_scalar_type
+
+    values = program["graph_module"].get("graph", {}).get("tensor_values") or {}
+    total = 0
+    for name, meta in values.items():
+        sizes = meta.get("sizes") if isinstance(meta, dict) else None
+        if not isinstance(sizes, list):
+            continue
+        numel = 1
+        for size in sizes:
+            numel *= _size_at_one(size, what)
+        try:
+            itemsize = torch.empty((), dtype=deserialize_scalar_type(meta.get("dtype"))).element_size()
+        except Exception:  # noqa: BLE001 - an unknown dtype: the deserializer will say so
+            itemsize = 8
+        total += numel * itemsize
+        if total > budget_bytes:
+            raise UnsafeFileError(f"{what}: its graph's tensors (up to {name}: {numel:,} elements) need "
+                                  f"{total / 2**20:,.0f} MiB per point, over the memory budget of "
+                                  f"{budget_bytes / 2**20:,.0f} MiB; {FIX}")
+
+
+def _size_at_one(size: Any, what: str) -> int:
+    """A serialized size (``as_int`` or a checked ``as_expr``) with every shape symbol at 1."""
+    if isinstance(size, dict) and isinstance(size.get("as_int"), int):
+        return max(size["as_int"], 0)
+    expression = (size.get("as_expr") or {}).get("expr_str") if isinstance(size, dict) else None
+    if not isinstance(expression, str):
+        return 1
+    return max(int(_evaluate_at_one(ast.parse(expression, mode="eval").body)), 0)
+
+
+def _evaluate_at_one(node: ast.AST) -> float:
+    """The value of a checked shape expression with its symbols at 1 (unknown functions: the
+    largest argument, a bound for sizes)."""
+    if isinstance(node, ast.Constant):
+        return float(node.value) if isinstance(node.value, (int, float)) and not isinstance(node.value, bool) else 1.0
+    if isinstance(node, ast.UnaryOp):
+        return -_evaluate_at_one(node.operand)
+    if isinstance(node, ast.Name):
+        return float(MAX_LITERAL) if node.id in ("oo", "int_oo", "zoo") else 1.0
+    if not isinstance(node, ast.Call):
+        return 1.0
+    name = node.func.id
+    if name == "Symbol":
+        return 1.0
+    args = [_evaluate_at_one(a) for a in node.args if not (isinstance(a, ast.Constant) and isinstance(a.value, str))]
+    if name in ("Integer", "Float", "Rational") and args:
+        return args[0] / (args[1] if len(args) > 1 and args[1] else 1.0)
+    if name == "Add":
+        return sum(args)
+    if name == "Mul":
+        return math.prod(args)
+    if name in ("FloorDiv", "CleanDiv", "IntTrueDiv", "FloatTrueDiv") and len(args) == 2 and args[1]:
+        return args[0] / args[1]
+    if name == "CeilDiv" and len(args) == 2 and args[1]:
+        return -(-args[0] // args[1])
+    if name in POWER_CALLS:
+        return 1.0  # a symbol's power (the only power the check admits)
+    return max(args, default=1.0)
 
 
 def _check_tensor_pickle(data: bytes, what: str) -> None:
@@ -191,9 +262,11 @@ def checked_program(program: Any, what: str) -> dict[str, Any]:
         raise UnsafeFileError(f"{what}: its range constraints name symbols other than torch's (s0, u3, ...); {FIX}")
     for entry in checked["graph_module"].get("module_call_graph") or []:
         signature = entry.get("signature") if isinstance(entry, dict) else None
-        if isinstance(signature, dict) and not signature.get("forward_arg_names"):
-            raise UnsafeFileError(f"{what}: its forward has no argument names (hnf needs a forward taking the "
-                                  f"points); {FIX}")
+        names = signature.get("forward_arg_names") if isinstance(signature, dict) else ["x"]
+        if not names or len(set(names)) != len(names) or any(keyword.iskeyword(n) or keyword.issoftkeyword(n)
+                                                             or n == "self" for n in names):
+            raise UnsafeFileError(f"{what}: its forward's argument names {names!r:.60} are missing, repeated or "
+                                  f"Python keywords (hnf needs a forward taking the points); {FIX}")
     guards = checked.get("guards_code") or []
     if not isinstance(guards, list) or not all(isinstance(g, str) and GUARD.match(g) for g in guards):
         shown = str(guards[0] if isinstance(guards, list) and guards else guards)[:60]
@@ -254,8 +327,12 @@ def check_shape_expression(text: str, what: str = "program") -> None:
     """Refuse a shape expression that is not one of the sympy forms torch.export writes.
 
     sympy parses these strings with ``eval``; this checks the Python syntax tree first:
-    calls of sympy constructors and torch's integer functions by name, names of symbols,
-    small number literals, arithmetic and comparisons. No attributes, subscripts or lambdas.
+    calls of sympy constructors and torch's integer functions by name, with at most
+    :data:`MAX_CALL_ARGUMENTS` arguments, symbols by name, integer literals below 2^63, a
+    decimal string for ``Float`` and a symbol name for ``Symbol`` (sympy computes with
+    whatever a string says: ``Rational('1e999999999')`` never finishes), a precision of at most
+    :data:`MAX_PRECISION` bits; at most :data:`MAX_EXPRESSION_NODES` nodes. No operators,
+    attributes, subscripts or lambdas.
 
     >>> check_shape_expression("Mul(Integer(2), Symbol('s77', positive=True, integer=True))")
     >>> check_shape_expression("__import__('os').system('id')")  # doctest: +ELLIPSIS
@@ -273,38 +350,48 @@ def check_shape_expression(text: str, what: str = "program") -> None:
         tree = ast.parse(text, mode="eval")
     except (SyntaxError, ValueError, RecursionError, MemoryError):
         refuse()
-    for node in ast.walk(tree):
+    nodes = list(ast.walk(tree))
+    if len(nodes) > MAX_EXPRESSION_NODES:
+        refuse()
+    for node in nodes:
         if isinstance(node, ast.Call):
             name = node.func.id if isinstance(node.func, ast.Name) else None
-            if name not in SYMPY_CALLS or any(k.arg not in SYMPY_KEYWORDS for k in node.keywords):
+            if name not in SYMPY_CALLS or len(node.args) + len(node.keywords) > MAX_CALL_ARGUMENTS:
+                refuse()
+            if any(k.arg not in SYMPY_KEYWORDS for k in node.keywords):
                 refuse()
             if name in POWER_CALLS and not _symbol_power(node):
                 refuse()
-            if name == "Symbol" and not (node.args and isinstance(node.args[0], ast.Constant)
-                                         and isinstance(node.args[0].value, str)
-                                         and SYMBOL_NAME.match(node.args[0].value)):
+            strings = [a for a in node.args if isinstance(a, ast.Constant) and isinstance(a.value, str)]
+            if name == "Symbol":
+                if not (node.args and node.args[0] in strings and SYMBOL_NAME.match(node.args[0].value)):
+                    refuse()
+            elif name == "Float":
+                if strings and not (node.args[0] in strings and DECIMAL.match(node.args[0].value)):
+                    refuse()
+            elif strings:
                 refuse()
         elif isinstance(node, ast.Name):
             known = node.id in SYMPY_CALLS or node.id in SYMPY_NAMES or SYMBOL_NAME.match(node.id)
             if not known or not isinstance(node.ctx, ast.Load):
                 refuse()
         elif isinstance(node, ast.keyword):
-            if not (isinstance(node.value, ast.Constant) and isinstance(node.value.value, (bool, int))):
+            value = node.value.value if isinstance(node.value, ast.Constant) else None
+            if not isinstance(value, (bool, int)) or (node.arg == "precision" and not
+                                                      (isinstance(value, int) and 1 <= value <= MAX_PRECISION)):
                 refuse()
         elif isinstance(node, ast.Constant):
             value = node.value
-            if isinstance(value, str):
-                if not TOKEN.match(value):
-                    refuse()
-            elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
                 if abs(value) >= MAX_LITERAL:
                     refuse()
-            elif not isinstance(value, bool) and value is not None:
+            elif not isinstance(value, (bool, str)) and value is not None:
                 refuse()
-        elif isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow):
-            refuse()
-        elif not isinstance(node, (ast.Expression, ast.BinOp, ast.UnaryOp, ast.BoolOp, ast.Compare,
-                                   ast.Load, *SYMPY_OPS)):
+        elif isinstance(node, ast.UnaryOp):
+            if not (isinstance(node.op, ast.USub) and isinstance(node.operand, ast.Constant)
+                    and isinstance(node.operand.value, int) and not isinstance(node.operand.value, bool)):
+                refuse()
+        elif not isinstance(node, (ast.Expression, ast.Load, ast.USub)):
             refuse()
 
 
@@ -417,6 +504,9 @@ def _payload(read: Callable[[str], bytes], folder: str, config_name: str, what: 
             raise HnfError(f"{what}: {kind} {fqn} reads {folder}{record} as {dtype}, another entry as "
                            f"{storage.dtype}; {FIX}")
         if sizes and all(s > 0 for s in sizes):
+            if math.prod(sizes) > storage.numel():  # a zero stride would make one number look like many
+                raise UnsafeFileError(f"{what}: {kind} {fqn} of shape {sizes} views more elements than its "
+                                      f"{storage.numel()}-element record holds; {FIX}")
             last = offset + sum((s - 1) * st for s, st in zip(sizes, strides))
             if last >= storage.numel():
                 raise HnfError(f"{what}: {kind} {fqn} reaches element {last} of a {storage.numel()}-element "
@@ -469,8 +559,9 @@ def _raw_record(data: bytes, dtype: torch.dtype, what: str) -> torch.Tensor:
 
 
 def _deserialize(program: dict[str, Any], weights: dict[str, torch.Tensor], constants: dict[str, torch.Tensor],
-                 what: str) -> torch.export.ExportedProgram:
-    """torch's deserializer on the checked program, with tensors hnf built (no example inputs)."""
+                 what: str) -> torch.nn.Module:
+    """torch's deserializer on the checked program, with tensors hnf built (no example inputs),
+    and the module it makes."""
     try:
         from torch._export.serde import schema
         from torch._export.serde.serialize import ExportedProgramDeserializer, _dict_to_dataclass
@@ -479,7 +570,7 @@ def _deserialize(program: dict[str, Any], weights: dict[str, torch.Tensor], cons
                        f"archives with; use torch >= 2.6 ({TRUST_FLAG} uses torch.export.load)") from None
     try:
         serialized = _dict_to_dataclass(schema.ExportedProgram, program)
-        return ExportedProgramDeserializer().deserialize(serialized, weights, constants, None)
+        return ExportedProgramDeserializer().deserialize(serialized, weights, constants, None).module()
     except HnfError:
         raise
     except Exception as exc:  # noqa: BLE001 - damaged or from another torch: one line

@@ -51,7 +51,7 @@ CLASS_GLOBAL = re.compile(r"__torch__(\.[A-Za-z0-9_]+)* [A-Za-z_][A-Za-z0-9_]*\Z
 TORCHBIND = re.compile(r"torch\.classes\b|__torch__\.torch\.classes")
 CODE_NAMESPACES = re.compile(r"\bops\.([A-Za-z_][A-Za-z0-9_]*)\.")
 DENIED_PRIMS = frozenset({"PythonOp", "CallFunction", "CallMethod", "fork", "awaitable", "awaitable_nowait",
-                          "rpc_async", "rpc_sync", "rpc_remote"})
+                          "rpc_async", "rpc_sync", "rpc_remote", "Enter", "Exit", "CreateObject"})
 
 
 def read_torchscript_module(path: Path, budget_bytes: int, *, trust_code: bool = False) -> torch.jit.ScriptModule:
@@ -78,6 +78,7 @@ def _is_code(member: str) -> bool:
 
 def _check_archive(path: Path, what: str) -> None:
     root, members = archive_members(path, what, FIX)
+    sizes = {m.filename[len(root) + 1:]: m.file_size for m in members}
     with zipfile.ZipFile(path) as archive:
         for member in members:
             name = member.filename[len(root) + 1:]
@@ -85,9 +86,69 @@ def _check_archive(path: Path, what: str) -> None:
                 raise UnsafeFileError(f"{what} holds {name}, which torch.jit.save does not write, so it was not "
                                       f"loaded; {FIX} ({TRUST_FLAG} loads it anyway)")
             if name.endswith("pkl"):
-                check_pickle_globals(archive.read(member), f"{what}: {name}", _script_global, FIX)
+                data = archive.read(member)
+                check_pickle_globals(data, f"{what}: {name}", _script_global, FIX)
+                if name in ("data.pkl", "constants.pkl"):
+                    _check_storages(data, name.removesuffix(".pkl"), sizes, f"{what}: {name}")
             elif name.endswith(".py"):
                 _check_code(archive.read(member).decode("utf-8", "replace"), f"{what}: {name}")
+
+
+STORAGE_BYTES = {"Float": 4, "Double": 8, "Half": 2, "BFloat16": 2, "Long": 8, "Int": 4, "Short": 2, "Char": 1,
+                 "Byte": 1, "Bool": 1, "ComplexFloat": 8, "ComplexDouble": 16}
+
+
+def _check_storages(data: bytes, folder: str, sizes: dict[str, int], what: str) -> None:
+    """Every storage a pickle declares fits in its record: TorchScript's C++ unpickler sizes a
+    storage from the pickle, so a larger count reads and writes past the record's buffer."""
+    for key, kind, numel in pickle_storages(data, what):
+        record = f"{folder}/{key}"
+        itemsize = STORAGE_BYTES.get(kind.removeprefix("torch ").removesuffix("Storage"))
+        if itemsize is None or record not in sizes:
+            raise UnsafeFileError(f"{what} declares a {kind} storage {key!r} that the archive does not hold as a "
+                                  f"plain record; {FIX}")
+        if not isinstance(numel, int) or numel < 0 or numel * itemsize > sizes[record]:
+            raise UnsafeFileError(f"{what} declares {numel} elements for {record}, which holds {sizes[record]} bytes "
+                                  f"(loading it would read and write past the data); the file is damaged or crafted")
+
+
+def pickle_storages(data: bytes, what: str) -> list[tuple[str, str, Any]]:
+    """(key, storage type, element count) of every ``('storage', type, key, location, numel)``
+    persistent id of a TorchScript pickle, read by an unpickler whose globals are inert stubs
+    (nothing the pickle names is imported or called)."""
+    import io
+    import pickle
+
+    class Stub:
+        """What every global of the pickle becomes: a class that records nothing and runs nothing."""
+
+        qualified = ""
+
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            pass
+
+        def __setstate__(self, state: Any) -> None:
+            pass
+
+    found: list[tuple[str, str, Any]] = []
+
+    class Reader(pickle.Unpickler):
+        def find_class(self, module: str, name: str) -> Any:
+            return type("Stub", (Stub,), {"qualified": f"{module} {name}"})
+
+        def persistent_load(self, pid: Any) -> Any:
+            if isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage":
+                found.append((str(pid[2]), str(getattr(pid[1], "qualified", pid[1])), pid[4]))
+            return Stub()
+
+    try:
+        Reader(io.BytesIO(data)).load()
+    except UnsafeFileError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a damaged pickle: one line
+        raise HnfError(f"{what} is not a whole pickle ({type(exc).__name__}); the file is damaged") from None
+    return found
+
 
 
 def _script_global(name: str) -> bool:
@@ -104,6 +165,17 @@ FILE_CALLS = re.compile(r"\btorch\s*\.\s*save\b|\bfrom_file\b|\bops\s*\.\s*aten\
 
 
 def _check_code(code: str, what: str) -> None:
+    """Refuse code that runs at load or beside forward, names file calls, TorchBind classes or
+    foreign operator namespaces, or that TorchScript's C++ parser cannot take safely (it
+    recurses once per nesting level: Python's parser, which stops at 200, checks it first).
+    The text checks give clear messages early; the loaded graphs are what is relied on."""
+    import ast
+
+    try:
+        ast.parse(code)
+    except (SyntaxError, RecursionError, MemoryError, ValueError) as exc:
+        raise UnsafeFileError(f"{what} is not code TorchScript writes ({type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0][:80] if str(exc) else ''}); {FIX}") from None
     code = code.replace("\\\n", " ").replace("\\\r\n", " ")  # line continuations: def \ NEWLINE __setstate__
     if LOAD_TIME_NAMES.search(code):
         name = LOAD_TIME_NAMES.search(code).group(0)
@@ -119,34 +191,61 @@ def _check_code(code: str, what: str) -> None:
         check_operator(namespace, "?", [], what, namespaces=("aten", "prim"))
 
 
+MAX_LOOP_TRIPS = 10**5
+"""Largest constant trip count of a loop in a field's methods (a loop without one is refused)."""
+CLASS_NAME = re.compile(r"__torch__(?:\.[A-Za-z0-9_]+)+")
+
+
 def check_script_graph(module: Any, what: str) -> None:
-    """Refuse a forward whose inlined graph calls anything but aten / prim operators that
-    touch no file, forks, or calls methods and functions it could not inline."""
-    graph = getattr(module, "inlined_graph", None)
-    if graph is None:
+    """Refuse a module whose methods (every method of every submodule, inlined) call anything
+    but aten / prim operators that touch no file, or build TorchScript class objects (whose
+    methods run outside the graphs: ``__enter__`` / ``__exit__`` of a ``with``), enter
+    context managers, cast objects unchecked, fork, call what they cannot inline, loop
+    without a constant bound, or run hooks."""
+    if getattr(module, "inlined_graph", None) is None:
         raise HnfError(f"{what} has no forward method; {FIX}")
+    modules = {sub._c._type().qualified_name() for sub in module.modules() if hasattr(sub, "_c")}
     for sub in module.modules():
-        hooks = [*sub._c._get_forward_pre_hooks(), *sub._c._get_forward_hooks()] if hasattr(sub, "_c") else []
-        if hooks:
+        if not hasattr(sub, "_c"):
+            continue
+        if [*sub._c._get_forward_pre_hooks(), *sub._c._get_forward_hooks()]:
             raise UnsafeFileError(f"{what} has forward hooks (code that runs around forward, outside its graph), so "
                                   f"it was not loaded; {FIX} ({TRUST_FLAG} loads it anyway)")
-    _check_block_nodes(graph.nodes(), what)
+        for name in sub._c._method_names():
+            graph = sub._c._get_method(name).inlined_graph
+            _check_block_nodes(graph.nodes(), f"{what} ({name})", modules)
 
 
-def _check_block_nodes(nodes: Any, what: str) -> None:
+def _check_block_nodes(nodes: Any, what: str, modules: set[str]) -> None:
     for node in nodes:
         namespace, _, name = node.kind().partition("::")
         if namespace == "prim" and name in DENIED_PRIMS:
-            raise UnsafeFileError(f"{what} calls prim::{name} in its forward (code hnf cannot check), so it was not "
+            raise UnsafeFileError(f"{what} calls prim::{name} (code hnf cannot check), so it was not "
                                   f"loaded; {FIX} ({TRUST_FLAG} loads it anyway)")
         strings = re.findall(r"str\?? (\w+)", node.schema()) if namespace == "aten" else []
         check_operator(namespace, name, strings, what, namespaces=("aten", "prim"))
-        for value in node.outputs():
-            if TORCHBIND.search(str(value.type())):
-                raise UnsafeFileError(f"{what} builds a TorchBind object ({value.type()}), so it was not loaded; "
+        for value in [*node.inputs(), *node.outputs()]:
+            text = str(value.type())
+            if TORCHBIND.search(text):
+                raise UnsafeFileError(f"{what} builds a TorchBind object ({text}), so it was not loaded; "
                                       f"{FIX} ({TRUST_FLAG} loads it anyway)")
+            classes = set(CLASS_NAME.findall(text)) - modules
+            if classes:
+                raise UnsafeFileError(f"{what} uses the TorchScript class {sorted(classes)[0]} (its methods run "
+                                      f"outside the graphs hnf checks), so it was not loaded; {FIX} ({TRUST_FLAG} "
+                                      "loads it anyway)")
+        if namespace == "prim" and name == "unchecked_cast" and CLASS_NAME.search(str(node.output().type())):
+            raise UnsafeFileError(f"{what} casts an object unchecked, which can read outside it, so it was not "
+                                  f"loaded; {FIX}")
+        if namespace == "prim" and name == "Loop":
+            trips = node.inputsAt(0).node()
+            bound = trips.i("value") if trips.kind() == "prim::Constant" and trips.hasAttribute("value") else None
+            if not isinstance(bound, int) or bound > MAX_LOOP_TRIPS:
+                raise UnsafeFileError(f"{what} has a loop without a constant bound of at most {MAX_LOOP_TRIPS} "
+                                      f"trips (it could run for ever), so it was not loaded; {FIX} ({TRUST_FLAG} "
+                                      "loads it anyway)")
         for block in node.blocks():
-            _check_block_nodes(block.nodes(), what)
+            _check_block_nodes(block.nodes(), what, modules)
         for attribute in node.attributeNames():
             if node.kindOf(attribute) == "g":
-                _check_block_nodes(node.g(attribute).nodes(), what)
+                _check_block_nodes(node.g(attribute).nodes(), what, modules)

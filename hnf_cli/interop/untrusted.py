@@ -87,6 +87,9 @@ def check_operator(namespace: str, name: str, arguments: list[str], what: str,
     if name.split(".")[0] in DENIED_OPERATORS or any(a in FILE_ARGUMENTS for a in arguments):
         raise UnsafeFileError(f"{what} calls {qualified}, which reads or writes files, so it was not loaded; "
                               f"a field has no use for it ({TRUST_FLAG} loads it anyway)")
+    if "polynomial" in name:  # special_laguerre_polynomial_l(x, n): n steps per element, n from the file
+        raise UnsafeFileError(f"{what} calls {qualified}, whose work grows with a number the file sets, so it "
+                              f"was not loaded; a field has no use for it ({TRUST_FLAG} loads it anyway)")
 
 
 def is_tensor_global(name: str) -> bool:
