@@ -132,6 +132,15 @@ bench-compile: $(BENCH_CKPT_DEP)
 	@mkdir -p $(BENCH_RESULTS)
 	$(BIN)/python benchmarks/bench_compile.py --checkpoint $(BENCH_CKPT) --out $(BENCH_RESULTS)/compile $(BENCH_COMPILE_OPTS)
 
+## bench-first-run: the first run on a fresh machine (issue 35): hnf normals --n 65536, render 512
+##   (ad,polyfit), mesh 256^3, finetune and evaluate (defaults) on the bunny field, each with an empty
+##   compile cache, then warm, then --no-compile; default threads, a fresh process each
+.PHONY: bench-first-run
+bench-first-run: $(BENCH_CKPT_DEP)
+	@mkdir -p $(BENCH_RESULTS)
+	$(BIN)/python benchmarks/bench_first_run.py --checkpoint $(BENCH_CKPT) --mesh $(MESHES)/bunny.obj \
+	  --out $(BENCH_RESULTS)/first-run
+
 ## bench-mesh: part of make bench: hnf mesh on the bunny (vertex-normal error vs the mesh's own
 ## normals and FD's at 256^3, wall time, peak RSS at 512^3)
 bench-mesh: $(BENCH_CKPT_DEP)
@@ -172,6 +181,40 @@ bench-sigma-limits:
 $(RUNS)/torus.ckpt:
 	@mkdir -p $(RUNS)
 	$(BIN)/hnf train --shape torus -o $@ --force
+
+## bench-frontier: accuracy per evaluation of the fit (issue 32): error against k for each sampler
+##   (iid, sobol, shared, antithetic, sobol-antithetic, spherical), normals, curvature and GAD, at
+##   sigma 0.01 and each shape's best; first on the calibration shapes that chose the defaults
+##   (benchmarks/calibration_shapes.py, seed-1 points), then on the shared meshes' default fields in
+##   $(T1) and the torus (seed-0 points, the report). Trains the fields that are missing.
+CALIBRATION := $(RUNS)/calibration
+CAL_SHAPES  := box capsule thin-torus bumpy-sphere
+.PHONY: bench-frontier bench-frontier-calibration
+## bench-frontier-calibration: the calibration half of bench-frontier (the shapes that chose the defaults)
+bench-frontier-calibration: $(CAL_SHAPES:%=$(CALIBRATION)/%.ckpt)
+	$(BENCH_PY) benchmarks/bench_frontier.py --fields $(CALIBRATION) --meshes $(CALIBRATION) --points-seed 1 \
+	  --out $(BENCH_RESULTS)/frontier-calibration
+	$(BENCH_PY) benchmarks/bench_frontier.py --fields $(CALIBRATION) --meshes $(CALIBRATION) --points-seed 1 \
+	  --points 2048 --targets gad --samplers iid,sobol,antithetic,sobol-antithetic,spherical \
+	  --out $(BENCH_RESULTS)/frontier-calibration-gad
+
+## bench-sigma-reference: --sigma auto --reference (issue 34) against the ground-truth oracle: a dense
+##   and a sparse noisy cloud of each mesh's vertices and the training mesh (--reference source), on
+##   $(T1)'s fields and the torus; the criterion's settings and CURVATURE_FROM_NORMALS were chosen on
+##   the calibration shapes (bench-sigma-reference-calibration, seed-1 points)
+.PHONY: bench-sigma-reference bench-sigma-reference-calibration
+## bench-sigma-reference-calibration: the criterion's settings and CURVATURE_FROM_NORMALS on the calibration shapes
+bench-sigma-reference-calibration: $(CAL_SHAPES:%=$(CALIBRATION)/%.ckpt)
+	$(BENCH_PY) benchmarks/bench_sigma_reference.py --fields $(CALIBRATION) --meshes $(CALIBRATION) \
+	  --points-seed 1 --calibrate --out $(BENCH_RESULTS)/sigma-reference-calibration
+
+$(CALIBRATION)/%.obj:
+	@mkdir -p $(CALIBRATION)
+	$(BIN)/python benchmarks/calibration_shapes.py --out $(CALIBRATION)
+
+.PRECIOUS: $(CALIBRATION)/%.ckpt $(CALIBRATION)/%.obj
+$(CALIBRATION)/%.ckpt: | $(CALIBRATION)/%.obj
+	$(HNF) train $| -o $@ --force --quiet --json > $(CALIBRATION)/$*.train.json
 
 ## bench-scale: scaling out (issue 19): peak RSS of `hnf normals --points pts.h5` at 2^16 and 2^24
 ## queries, --workers 2 vs --workers 1 on 2^20 queries, per-task overhead, a model of a cluster
@@ -239,6 +282,14 @@ AUX_SWEEP  := --eval-points 1024 --fine 0 $(PAPER_SAMPLES)
 EVAL_OPTS  := --eval-points 8192 --mc-resolution 128 $(PAPER_SAMPLES)
 T1_SETTINGS := light: 1000 training steps, sweeps of 2048 points with 8 fine values (GAD, SFD_256: 1024, coarse only)
 endif
+
+# the reports of bench-frontier and bench-sigma-reference (above) need SHAPES and T1, defined here
+bench-frontier: bench-frontier-calibration $(SHAPES:%=$(T1)/%.ckpt) $(RUNS)/torus.ckpt
+	$(BENCH_PY) benchmarks/bench_frontier.py --fields $(T1) --meshes $(MESHES) --torus $(RUNS)/torus.ckpt \
+	  --points 2048 --points-seed 0 --best-sigma --out $(BENCH_RESULTS)/frontier
+bench-sigma-reference: $(SHAPES:%=$(T1)/%.ckpt) $(RUNS)/torus.ckpt
+	$(BENCH_PY) benchmarks/bench_sigma_reference.py --fields $(T1) --meshes $(MESHES) --torus $(RUNS)/torus.ckpt \
+	  --points-seed 0 --out $(BENCH_RESULTS)/sigma-reference
 
 # ENGINE=dask: the missing fields are trained first as one `hnf batch` (Dask tasks on a local
 # cluster of WORKERS processes, one thread each), then the per-shape steps run as usual

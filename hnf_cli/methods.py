@@ -34,6 +34,9 @@ __all__ = [
     "check_degree",
     "check_fit_k",
     "check_length",
+    "FIT_SAMPLES",
+    "PAPER_SAMPLES",
+    "fit_samples",
     "method_help",
     "parse_methods",
 ]
@@ -94,6 +97,38 @@ DEGREES: tuple[int, ...] = (1, 2)
 assert set(CURVATURE_METHODS) == {m.name for m in METHODS.values() if m.curvature}
 assert all(METHODS[m].parameter for m in SWEPT_NORMAL_METHODS)
 
+PAPER_SAMPLES: tuple[str, int] = ("iid", 256)
+"""The paper's samples: i.i.d. Gaussian offsets, k = 256 (``--sampler iid --k 256``; hnf's
+default before 2026-12-19, and still that of ``--sigma auto``'s search)."""
+
+FIT_SAMPLES: dict[str, tuple[str, int]] = {"linear": ("sobol-antithetic", 128), "quadratic": ("sobol", 256),
+                                           "gad": ("sobol", 256)}
+"""Default (sampler, k) of each sampling operator: the linear fit (normals), the quadratic fit
+(curvature, ``--degree 2`` normals) and GAD. Chosen by ``benchmarks/bench_frontier.py`` on four
+calibration shapes that hnf's reports do not use (box, capsule, thin torus, bumpy sphere;
+seed-1 points): the linear fit's error with antithetic Sobol pairs at k = 128 is 0.88x that of
+i.i.d. samples at k = 256 (geometric mean; worst shape 0.96x) for half the evaluations; the
+quadratic fit needs its k = 256 (at 128 every sampler is worse than i.i.d. 256) and Sobol
+samples give 0.92x (worst 0.94x); GAD's error is the autodiff noise it averages, which no
+design reduces faster than 1 / sqrt(k): Sobol at k = 256 gives 0.98x (worst 0.99x), every
+sampler at 128 1.24-1.27x. Figures in docs/benchmarks.md (``make bench-frontier``)."""
+
+
+def fit_samples(operator: str, sampler: str | None = None, k: int | None = None) -> tuple[str, int]:
+    """``(sampler, k)`` of a sampling operator (``linear``, ``quadratic`` or ``gad``): the given
+    ones, else :data:`FIT_SAMPLES`'s (``sobol`` instead of ``sobol-antithetic`` for an odd k).
+
+    >>> fit_samples("linear")
+    ('sobol-antithetic', 128)
+    >>> fit_samples("quadratic", k=512)
+    ('sobol', 512)
+    """
+    default_sampler, default_k = FIT_SAMPLES[operator]
+    if sampler is None and k is not None and k % 2 and default_sampler.endswith("antithetic"):
+        default_sampler = "sobol"  # pairs need an even k: an odd one given alone gets plain Sobol samples
+    return (default_sampler if sampler is None else sampler), (default_k if k is None else k)
+
+
 @dataclass(frozen=True)
 class OperatorOptions:
     """How to differentiate: method and its parameters (lengths in the normalised frame)."""
@@ -104,10 +139,10 @@ class OperatorOptions:
     """Std of the Gaussian samples (polyfit, gad), normalised units."""
     h: float = METHODS["fd"].default
     """Finite-difference step (fd, sfd), normalised units."""
-    k: int = 256
-    """Samples per query (polyfit, gad)."""
-    sampler: str = "iid"
-    """iid | sobol | shared."""
+    k: int | None = None
+    """Samples per query (polyfit, gad); None: the operator's default (:data:`FIT_SAMPLES`)."""
+    sampler: str | None = None
+    """iid | sobol | shared | antithetic | sobol-antithetic | spherical; None: the operator's default."""
     degree: int = 1
     """Polynomial degree of the normals fit (1 linear, 2 quadratic)."""
     samples: int = 1
@@ -118,6 +153,20 @@ class OperatorOptions:
     sigma_mode: str = "fixed"
     """fixed (``sigma`` as given), auto (one sigma chosen per field and target) or adaptive (one per
     point); see :mod:`hnf_cli.operators.bandwidth`. The jobs replace ``sigma`` by the choice."""
+    reference: str | None = None
+    """With ``sigma_mode`` auto: choose sigma against this reference (a point cloud or mesh file,
+    or ``source``: the training mesh; :mod:`hnf_cli.operators.reference_sigma`)."""
+
+    def resolved(self, operator: str | None = None) -> OperatorOptions:
+        """These options with ``sampler`` and ``k`` filled in for ``operator`` (``linear``,
+        ``quadratic`` or ``gad``; default: the fit of ``method`` and ``degree``), as reports and
+        files record them."""
+        from dataclasses import replace
+
+        if operator is None:
+            operator = "gad" if self.method == "gad" else ("quadratic" if self.degree == 2 else "linear")
+        sampler, k = fit_samples(operator, self.sampler, self.k)
+        return replace(self, sampler=sampler, k=k)
 
     def to_attrs(self) -> dict[str, Any]:
         return {k: ("none" if v is None else v) for k, v in asdict(self).items()}

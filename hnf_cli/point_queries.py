@@ -28,7 +28,7 @@ from hnf_cli.operators.engine import run_chunked
 from hnf_cli.operators.sampling import check_sampler
 
 __all__ = ["MIN_LENGTH", "OperatorOptions", "check_length", "check_options", "compute_curvature",
-           "compute_normals", "query_points", "to_source_frame"]
+           "compute_normals", "query_points", "resolved_options", "to_source_frame"]
 
 Progress = Callable[[int], object]
 
@@ -57,6 +57,13 @@ def query_points(checkpoint: Checkpoint, *, points_path: str | Path | None, n: i
     return pts, "zero level set"
 
 
+def resolved_options(opts: OperatorOptions, quantity: str | None = None) -> OperatorOptions:
+    """``opts`` with the sampler and k of the fit that computes ``quantity`` (a curvature: the
+    quadratic fit; normals: the method's and degree's) filled in where not given, as reports
+    and output files record them."""
+    return opts.resolved("quadratic" if quantity is not None and opts.method == "polyfit" else None)
+
+
 def check_options(opts: OperatorOptions, *, quantity: str | None = None) -> None:
     """Refuse unknown methods and bad values before any work starts."""
     methods = GRADIENT_METHODS if quantity is None else CURVATURE_METHODS
@@ -69,8 +76,11 @@ def check_options(opts: OperatorOptions, *, quantity: str | None = None) -> None
         raise HnfUsageError(f"--sigma mode must be a number, auto or adaptive, got {opts.sigma_mode!r}")
     if opts.sigma_mode == "adaptive" and opts.method != "polyfit":
         raise HnfUsageError(f"--sigma adaptive needs --method polyfit, got {opts.method}")
+    if opts.reference is not None and opts.sigma_mode != "auto":
+        raise HnfUsageError("--reference chooses sigma: give it with --sigma auto")
     check_length("--h", opts.h)
-    check_sampler(opts.sampler)  # also when the method ignores it: a typo must not pass silently
+    if opts.sampler is not None:
+        check_sampler(opts.sampler)  # also when the method ignores it: a typo must not pass silently
     check_degree(opts.degree)
     if opts.samples < 1:
         raise HnfUsageError(f"--samples must be positive, got {opts.samples}")

@@ -146,17 +146,16 @@ def _oracle(field, p, exact, ladder, target):
     return np.asarray(errs)
 
 
-@pytest.mark.parametrize("target", [
-    pytest.param("normals", marks=pytest.mark.xfail(strict=True, reason="known miss: with spatially white noise "
-                                                    "the plug-in's coherent-noise weight overestimates the noise "
-                                                    "and chooses 2.5x the best sigma (2x its error)")),
-    "curvature"])
+@pytest.mark.parametrize("target", ["normals", "curvature"])
 def test_auto_sigma_near_the_optimum_on_a_noisy_torus(target):
-    """Torus + noise of known amplitude: the chosen sigma's error is close to the best of a fine
-    sweep against the exact normals / curvature (selection points of another seed). Normals:
-    spatially white noise; curvature: three levels of grid noise (cells 2/64 to 2/256). (Normals
-    on that grid noise are also a miss: the criterion rises from the finest cell on and the
-    choice is the bracket's end, 1.7x the best error.)"""
+    """Torus + noise of known amplitude: the chosen sigma's error, with the default fit, is close
+    to the best of a fine sweep against the exact normals / curvature (selection points of
+    another seed). Normals: spatially white noise; curvature: three levels of grid noise (cells
+    2/64 to 2/256). (With the paper's i.i.d. k = 256 fit, the default before issue 32, the
+    normals were a known miss: the chosen 2.5x the best sigma gave 2x the best error; the
+    antithetic Sobol fit's error grows more slowly above its best sigma. Normals on that grid
+    noise are still a miss: the criterion rises from the finest cell on and the choice is the
+    bracket's end.)"""
     if target == "normals":
         field = lambda x: (TORUS.sdf(x.double()) + white_noise(x, 1e-4)).float()  # noqa: E731
     else:
@@ -261,7 +260,7 @@ def test_explicit_sigma_is_unchanged(tiny, tmp_path, capsys):
     ckpt = load_checkpoint(tiny.checkpoint)
     pts = (np.load(tiny.points) - np.asarray(ckpt.center)) * ckpt.scale
     expected = torch.nn.functional.normalize(polyfit_gradient(ckpt.field, torch.from_numpy(pts).float(),
-                                                              sigma=2e-3, k=256, seed=0), dim=-1)
+                                                              sigma=2e-3, seed=0), dim=-1)  # the same defaults
     with h5py.File(out) as f:
         np.testing.assert_array_equal(f["normals"][:], expected.double().numpy())
 

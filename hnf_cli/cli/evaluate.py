@@ -22,6 +22,7 @@ from hnf_cli.cli.options import (
     JsonOpt,
     KOpt,
     QuietOpt,
+    ReferenceOpt,
     SamplerOpt,
     SeedOpt,
     StepOpt,
@@ -55,8 +56,8 @@ def evaluate(
     curvature_sigma: Annotated[float, typer.Option("--curvature-sigma", help="polyfit sigma for curvature.")]
     = POLYFIT.curvature_default,
     curvature_h: Annotated[float, typer.Option("--curvature-h", help="FD step for curvature.")] = FD.curvature_default,
-    k: KOpt = 256,
-    sampler: SamplerOpt = "iid",
+    k: KOpt = None,
+    sampler: SamplerOpt = None,
     degree: Annotated[int, typer.Option("--degree", help="polyfit degree for normals.")] = 1,
     eval_points: EvalPointsOpt = 2**18,
     surface: Annotated[bool, typer.Option("--surface/--no-surface", help="Chamfer distance and F-score of the "
@@ -134,8 +135,8 @@ def sweep_sigma(
     target: Annotated[str, typer.Option("--target", help="normals (criterion: mean angle) or curvature "
                                         "(criterion: mean RRE).")] = "normals",
     method: Annotated[str, typer.Option("--method", "-m", help=SWEPT_HELP)] = "polyfit",
-    k: KOpt = 256,
-    sampler: SamplerOpt = "iid",
+    k: KOpt = None,
+    sampler: SamplerOpt = None,
     degree: Annotated[int, typer.Option("--degree", help="polyfit degree for normals.")] = 1,
     fine: Annotated[int, typer.Option("--fine", help="Values in the second, zoomed level (the paper: 20; 0 "
                                       "for the coarse level only).")] = 20,
@@ -157,6 +158,7 @@ def sweep_sigma(
     as_json: JsonOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print only the best value (for shell capture); "
                                         "no progress bar.")] = False,
+    reference: ReferenceOpt = None,
 ) -> None:
     """Telescopic search of sigma (or FD's h) against a mesh's ground truth, beside the criterion of
     --sigma auto; without --mesh the criterion alone.
@@ -168,7 +170,8 @@ def sweep_sigma(
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = run_sweep(checkpoint, mesh, target=target, method=method, k=k, sampler=sampler, degree=degree, fine=fine,
                        eval_points=eval_points, output=output, chunk=chunk, seed=seed, device=device,
-                       compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
+                       compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source,
+                       reference=reference)
     if quiet:
         typer.echo(f"{result.best:.6g}")
     elif as_json:

@@ -19,6 +19,7 @@ from hnf_cli.cli.options import (
     FrameOpt,
     JsonOpt,
     QuietOpt,
+    ReferenceOpt,
     ResumeOpt,
     SamplerOpt,
     SaveEveryOpt,
@@ -93,6 +94,7 @@ def finetune(
     field: FieldOpt = None,
     trust_file_code: TrustCodeOpt = False,
     step: StepOpt = None,
+    reference: ReferenceOpt = None,
     compile_field: CompileOpt = None,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
@@ -110,6 +112,8 @@ def finetune(
     single = _sigma(sigma) if sigma is not None else METHODS["polyfit"].default
     member_sigmas = parse_floats(sigmas, "--sigmas") if sigmas else (single,)
     member_hs = parse_floats(hs, "--hs") if hs else (2 / 128,)
+    if reference is not None and "auto" not in member_sigmas:
+        raise HnfUsageError("--reference chooses sigma: give it with --sigma auto")
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = finetune_field(checkpoint, output, sigmas=member_sigmas, target=target, hs=member_hs, steps=steps, lr=lr,
                             lr_final=lr_final, fresh_consistency=fresh_consistency, lam=lam,
@@ -118,7 +122,8 @@ def finetune(
                             freeze_mlp=freeze_mlp, batch=batch,
                             pool_size=pool_size, k=k, sampler=sampler, mesh=mesh, eval_points=eval_points, plot=plot,
                             resume=resume, save_every=save_every, seed=seed, device=device,
-                            compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source)
+                            compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source,
+                            reference=reference)
     emit_report(result.report, as_json=as_json, title="hnf finetune")
 
 

@@ -26,14 +26,18 @@ from hnf_cli.cli.options import (
     SamplerOpt,
     SchedulerOpt,
     SeedOpt,
-    SigmaOpt,
+    SigmaChoiceOpt,
     StepOpt,
     TrustCodeOpt,
     WorkersOpt,
     import_source,
+    sigma_settings,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
+from hnf_cli.errors import HnfUsageError
 from hnf_cli.methods import METHODS
+
+SIGMA_DEFAULT_TEXT = f"{METHODS['polyfit'].default:g}"
 
 
 @handle_errors
@@ -53,10 +57,13 @@ def mesh(
     color: Annotated[bool, typer.Option("--color/--no-color", help="Colour the vertices by curvature.")] = True,
     reference: Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh: Chamfer distance, F-score "
                                                       "and per-vertex normal errors in the report.")] = None,
-    sigma: SigmaOpt = METHODS["polyfit"].default,
+    sigma: SigmaChoiceOpt = SIGMA_DEFAULT_TEXT,
+    sigma_reference: Annotated[Optional[str], typer.Option("--reference", help="With --sigma auto: choose sigma "
+                                                           "against the data the field was fitted to (a point cloud "
+                                                           "or mesh, or `source`; see hnf normals --help).")] = None,
     h: HOpt = METHODS["fd"].default,
-    k: KOpt = 128,
-    sampler: SamplerOpt = "sobol",
+    k: KOpt = None,
+    sampler: SamplerOpt = None,
     chunk: ChunkOpt = None,
     max_memory: MemOpt = None,
     seed: SeedOpt = 0,
@@ -81,8 +88,11 @@ def mesh(
     from hnf_cli.jobs.mesh import MeshOptions, mesh_checkpoint
     from hnf_cli.methods import OperatorOptions
 
-    operator = OperatorOptions(method="polyfit", sigma=sigma, h=h, k=k, sampler=sampler, seed=seed, chunk=chunk,
-                               max_memory_mb=max_memory)
+    chosen = sigma_settings(sigma)
+    if chosen.get("sigma_mode") == "adaptive":
+        raise HnfUsageError("hnf mesh takes --sigma as a number or auto; adaptive is for hnf normals and curvature")
+    operator = OperatorOptions(method="polyfit", **chosen, h=h, k=k, sampler=sampler, seed=seed, chunk=chunk,
+                               max_memory_mb=max_memory, reference=sigma_reference)
     options = MeshOptions(resolution=resolution, normals=normals, curvature=curvature, snap=snap, color=color,
                           operator=operator)
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)

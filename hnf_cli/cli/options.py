@@ -27,10 +27,20 @@ SigmaChoiceOpt = Annotated[str, typer.Option("--sigma", help="Std of the Gaussia
                                                "closer to the best sigma than the fixed default.")]
 # the fixed default of --sigma where the option also takes auto / adaptive (a string option)
 SIGMA_DEFAULT_TEXT = f"{METHODS['polyfit'].default:g}"
+ReferenceOpt = Annotated[Optional[str], typer.Option("--reference", help="With --sigma auto: choose sigma by agreement "
+                                                     "with the data the field was fitted to: a point cloud "
+                                                     "(PLY/XYZ/NPY/HDF5, with or without normals) or a mesh, in the "
+                                                     "mesh frame, or `source` (the training mesh the checkpoint "
+                                                     "records, checked by sha256).")]
 HOpt = Annotated[float, typer.Option("--h", help="Finite-difference step (fd, sfd), normalised frame.")]
-KOpt = Annotated[int, typer.Option("--k", help="Samples per query point (polyfit, gad).")]
-SamplerOpt = Annotated[str, typer.Option("--sampler", help="iid (the paper's), sobol (scrambled Sobol), or "
-                                         "shared (one Sobol stencil for all queries).")]
+KOpt = Annotated[Optional[int], typer.Option("--k", help="Samples per query point (polyfit, gad). Default: 128 "
+                                              "for linear fits (normals) and GAD, 256 for quadratic fits (curvature, "
+                                              "--degree 2). The paper's: --sampler iid --k 256.", show_default=False)]
+SamplerOpt = Annotated[Optional[str], typer.Option("--sampler", help="sobol-antithetic (the default of linear fits and "
+                                                   "GAD: Sobol pairs z, -z), sobol (scrambled Sobol, the default of "
+                                                   "quadratic fits), iid (the paper's), shared (one Sobol stencil for "
+                                                   "all queries), antithetic (iid pairs) or spherical (a rotated "
+                                                   "antipodal design).", show_default=False)]
 PointsOpt = Annotated[Optional[str], typer.Option("--points", "-p", help="Query points in the mesh's frame: "
                                                   "PLY/OBJ vertices, NPY, HDF5, CSV/XYZ text, or - for stdin.")]
 QueryPointsOpt = Annotated[Optional[str], typer.Option(
@@ -55,8 +65,10 @@ ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupt
 SaveEveryOpt = Annotated[int, typer.Option("--save-every", help="Steps between resume states (0: none).")]
 CompileOpt = Annotated[Optional[bool], typer.Option("--compile/--no-compile", help="Evaluate the field through "
                                                     "torch.compile (about 4x faster field evaluations on a CPU, "
-                                                    "after a one-off compilation of 10-50 s, cached on disk). "
-                                                    "Default: when the job makes over 10^7 field evaluations.")]
+                                                    "after a one-off compilation of 40-110 s a graph, then a few "
+                                                    "seconds from the disk cache). Default: each graph where its "
+                                                    "own work repays the compilation ahead (the report's `compile` "
+                                                    "says why).")]
 MeshOpt = Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh: add accuracy metrics against "
                                                  "its ground truth (closest mesh point) to the report.")]
 EvalPointsOpt = Annotated[int, typer.Option("--eval-points", help="Ground-truth surface samples (the paper: "

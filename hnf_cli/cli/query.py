@@ -27,6 +27,7 @@ from hnf_cli.cli.options import (
     NOpt,
     QueryPointsOpt,
     QuietOpt,
+    ReferenceOpt,
     SamplerOpt,
     SchedulerOpt,
     SeedOpt,
@@ -49,9 +50,10 @@ def normals(
                                                   "Default CKPT-normals.h5.")] = None,
     method: MethodOpt = "polyfit",
     sigma: SigmaChoiceOpt = SIGMA_DEFAULT_TEXT,
+    reference: ReferenceOpt = None,
     h: HOpt = 2 / 128,
-    k: KOpt = 256,
-    sampler: SamplerOpt = "iid",
+    k: KOpt = None,
+    sampler: SamplerOpt = None,
     degree: Annotated[int, typer.Option("--degree", help="Polynomial degree of the fit (1 linear as in the "
                                         "paper, 2 quadratic).")] = 1,
     samples: Annotated[int, typer.Option("--samples", help="Random directions averaged by sfd (256 gives "
@@ -85,7 +87,7 @@ def normals(
     from hnf_cli.point_queries import OperatorOptions
 
     options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, degree=degree,
-                              samples=samples, seed=seed, chunk=chunk, max_memory_mb=max_memory)
+                              samples=samples, seed=seed, chunk=chunk, max_memory_mb=max_memory, reference=reference)
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = query_normals(checkpoint, output, options=options, points=points, n=n, mesh=mesh, device=device,
                            compile_field=compile_field, force=force, reporter=ConsoleReporter(quiet), source=source,
@@ -104,9 +106,10 @@ def curvature(
     method: Annotated[str, typer.Option("--method", "-m", help="polyfit (quadratic fit) or fd (central-"
                                         "difference Hessian); ad is ~0 on ReLU hybrid fields.")] = "polyfit",
     sigma: SigmaChoiceOpt = SIGMA_DEFAULT_TEXT,
+    reference: ReferenceOpt = None,
     h: Annotated[float, typer.Option("--h", help="Finite-difference step (fd), normalised frame.")] = 2 / 64,
-    k: KOpt = 256,
-    sampler: SamplerOpt = "iid",
+    k: KOpt = None,
+    sampler: SamplerOpt = None,
     points: QueryPointsOpt = None,
     n: NOpt = 4096,
     mesh: MeshOpt = None,
@@ -138,7 +141,7 @@ def curvature(
     from hnf_cli.point_queries import OperatorOptions
 
     options = OperatorOptions(method=method, **sigma_settings(sigma), h=h, k=k, sampler=sampler, seed=seed,
-                              chunk=chunk, max_memory_mb=max_memory)
+                              chunk=chunk, max_memory_mb=max_memory, reference=reference)
     checkpoint, source = import_source(checkpoint, config, frame, frame_from_mesh, field, trust_file_code, step)
     result = query_curvature(checkpoint, output, quantity=quantity, options=options, points=points, n=n, mesh=mesh,
                              device=device, compile_field=compile_field, force=force, colormap=not no_color,

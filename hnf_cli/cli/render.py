@@ -66,8 +66,8 @@ def render(
     gad_sigma: Annotated[float, typer.Option("--gad-sigma", help="GAD sigma, normalised frame.")] = GAD.default,
     h: Annotated[float, typer.Option("--h", help="FD step, normalised frame.")] = FD.default,
     sfd_h: Annotated[float, typer.Option("--sfd-h", help="SFD / SFD256 step, normalised frame.")] = SFD.default,
-    k: KOpt = 256,
-    sampler: SamplerOpt = "iid",
+    k: KOpt = None,
+    sampler: SamplerOpt = None,
     degree: Annotated[int, typer.Option("--degree", help="Polynomial degree of the fit (1 or 2).")] = 1,
     chunk: Annotated[Optional[int], typer.Option("--chunk", help="Rays traced together (default 65536) and "
                                                  "points per operator chunk (default: from a 512 MB budget).")]

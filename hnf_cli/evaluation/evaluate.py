@@ -39,8 +39,9 @@ class MethodSettings:
     sfd_h: float = METHODS["sfd"].default
     curvature_sigma: float = METHODS["polyfit"].curvature_default
     curvature_h: float = METHODS["fd"].curvature_default
-    k: int = 256
-    sampler: str = "iid"
+    k: int | None = None
+    """Samples of polyfit and GAD; None: each fit's default (:data:`~hnf_cli.methods.FIT_SAMPLES`)."""
+    sampler: str | None = None
     degree: int = 1
     seed: int = 0
     chunk: int | None = None
@@ -58,8 +59,14 @@ class MethodSettings:
         entry = METHODS[method]
         value = self.value(method, target) if value is None else value
         lengths = {entry.parameter: value} if entry.parameter is not None else {}
-        return OperatorOptions(method=entry.base, samples=entry.samples, k=self.k, sampler=self.sampler,
-                               degree=self.degree, seed=self.seed, chunk=self.chunk, **lengths)
+        options = OperatorOptions(method=entry.base, samples=entry.samples, k=self.k, sampler=self.sampler,
+                                  degree=self.degree, seed=self.seed, chunk=self.chunk, **lengths)
+        return options.resolved("quadratic" if target == "curvature" and entry.base == "polyfit" else None)
+
+    def samples(self, method: str, target: str = "normals") -> dict[str, Any]:
+        """``{"sampler", "k"}`` that ``method`` uses for ``target`` (empty when it draws none)."""
+        options = self.operator_options(method, target)
+        return {"sampler": options.sampler, "k": options.k} if options.method in ("polyfit", "gad") else {}
 
 
 @dataclass
@@ -95,7 +102,7 @@ def evaluate_normals(field: Callable, truth: GroundTruthInField, method: str, va
     seconds = time.perf_counter() - start
     metrics = normal_metrics(grad.detach().double().cpu().numpy(), truth.normals)
     return {"method": method, "target": "normals", "parameter": METHODS[method].parameter, "value": value,
-            **metrics, "seconds": seconds}
+            **settings.samples(method), **metrics, "seconds": seconds}
 
 
 def evaluate_curvature(field: Callable, truth: GroundTruthInField, method: str, value: float,
@@ -107,7 +114,7 @@ def evaluate_curvature(field: Callable, truth: GroundTruthInField, method: str, 
     seconds = time.perf_counter() - start
     metrics = curvature_metrics(values.detach().double().cpu().numpy(), truth.mean_curvature)
     return {"method": method, "target": "curvature", "parameter": METHODS[method].parameter, "value": value,
-            **metrics, "seconds": seconds}
+            **settings.samples(method, "curvature"), **metrics, "seconds": seconds}
 
 
 def evaluate_methods(field: Callable, truth: GroundTruthInField, methods: list[str], settings: MethodSettings,
@@ -128,7 +135,10 @@ def evaluate_methods(field: Callable, truth: GroundTruthInField, methods: list[s
 
 
 def settings_dict(settings: MethodSettings) -> dict[str, Any]:
-    return {k: ("none" if v is None else v) for k, v in asdict(settings).items()}
+    """The settings as JSON / HDF5 values; an unset k or sampler is each fit's default (the rows
+    say which)."""
+    return {k: ("default" if v is None and k in ("k", "sampler") else "none" if v is None else v)
+            for k, v in asdict(settings).items()}
 
 
 def markdown_table(rows: list[dict[str, Any]], title: str = "") -> str:

@@ -28,6 +28,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 import warnings
 from pathlib import Path
 from typing import Any
@@ -102,13 +103,34 @@ class CompiledField(nn.Module):
     (checked equal to float32 rounding in the tests).
     """
 
-    def __init__(self, field: nn.Module, training: bool = False):
+    def __init__(self, field: nn.Module, training: bool = False, graphs: tuple[str, ...] = ("forward", "gradient"),
+                 plans: dict[str, Any] | None = None, device: Any = "cpu"):
         super().__init__()
         self.field = field
         self.training_graphs = training
+        self.graphs = frozenset(graphs)
+        """The graphs compiled (:data:`~hnf_cli.fields.compile_policy.GRAPHS`); the others run eager."""
+        self.plans = plans or {}
+        """Why each graph is compiled or not (:func:`~hnf_cli.fields.compile_policy.plan_graphs`)."""
+        self.compile_seconds: dict[str, float] = {}
+        """Per compiled graph, its first call's seconds (the compilation, nearly all of it)."""
+        self.device = device
         self._compiled: Any = None
         self._compiled_gradient: Any = None
         self.fallback_reason: str | None = None
+
+    def _first_call(self, graph: str, call: Any, *args: Any) -> Any:
+        """``call(*args)``, timed and recorded as the graph's compilation when it is its first."""
+        if graph in self.compile_seconds:
+            return call(*args)
+        started = time.perf_counter()
+        out = call(*args)
+        self.compile_seconds[graph] = time.perf_counter() - started
+        from hnf_cli.fields.compile_policy import graph_key, record_compiled
+
+        recorded = f"training-{graph}" if self.training_graphs else graph  # training graphs differ
+        record_compiled(graph_key(self.field, recorded, self.device), self.compile_seconds[graph])
+        return out
 
     @property
     def config(self) -> Any:
@@ -127,14 +149,15 @@ class CompiledField(nn.Module):
         Measured on the default ngp field, 2^14 points, two threads: 50.9 ms against 107.7 ms
         for eager autograd (2.1x); equal to it to float32 rounding.
         """
-        if self.fallback_reason is not None or not hasattr(self.field, "value_and_gradient") or len(points) < 2:
+        if self.fallback_reason is not None or not hasattr(self.field, "value_and_gradient") or len(points) < 2 \
+                or "gradient" not in self.graphs:
             return None
         if self._compiled_gradient is None:
             _use_graph_cache()
             self._compiled_gradient = torch.compile(self.field.value_and_gradient, dynamic=True)
         try:
             with torch.no_grad():
-                return self._compiled_gradient(points.detach().clone())
+                return self._first_call("gradient", self._compiled_gradient, points.detach().clone())
         except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back to autograd, same results
             self._give_up(exc)
             return None
@@ -152,19 +175,21 @@ class CompiledField(nn.Module):
                 values = self.field(x)
                 (grad,) = torch.autograd.grad(values.sum(), x, create_graph=True)
             return values, grad
-        if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2:
+        if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2 \
+                or "gradient" not in self.graphs:
             return closed_form(points)
         if self._compiled_gradient is None:
             _use_graph_cache()
             self._compiled_gradient = torch.compile(closed_form, dynamic=True)
         try:
-            return self._compiled_gradient(points.detach().clone())
+            return self._first_call("gradient", self._compiled_gradient, points.detach().clone())
         except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, same results
             self._give_up(exc)
             return closed_form(points)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2:
+        if self.fallback_reason is not None or self._needs_graph(points) or len(points) < 2 \
+                or "forward" not in self.graphs:
             return self.field(points)
         if self._compiled is None:
             _use_graph_cache()
@@ -174,10 +199,23 @@ class CompiledField(nn.Module):
             # whole tensor (or the reverse) recompiled the graph, doubling the one-off cost
             points = points.clone()
         try:
-            return self._compiled(points)
+            return self._first_call("forward", self._compiled, points)
         except Exception as exc:  # noqa: BLE001 - any compiler failure: fall back, same results
             self._give_up(exc)
             return self.field(points)
+
+    def compile_report(self) -> dict[str, Any]:
+        """Per graph: compiled or not, why, and (compiled) the seconds its compilation took."""
+        out = {}
+        for graph, plan in self.plans.items():
+            entry = plan.report() if hasattr(plan, "report") else dict(plan)
+            entry["compiled"] = graph in self.graphs and self.fallback_reason is None
+            if graph in self.compile_seconds:
+                entry["compile_seconds_measured"] = round(self.compile_seconds[graph], 2)
+            out[graph] = entry
+        if self.fallback_reason is not None:
+            out["fallback"] = self.fallback_reason
+        return out
 
     def _give_up(self, exc: Exception) -> None:
         """Record why compilation failed and warn once; the plain module serves from then on."""
@@ -186,7 +224,8 @@ class CompiledField(nn.Module):
                       RuntimeWarning, stacklevel=3)
 
 
-def compile_field(field: nn.Module, training: bool = False) -> CompiledField:
+def compile_field(field: nn.Module, training: bool = False, graphs: tuple[str, ...] = ("forward", "gradient"),
+                  plans: dict[str, Any] | None = None, device: Any = "cpu") -> CompiledField:
     """Wrap ``field`` so that its no-grad evaluations are compiled (see the module doc).
 
     Parameters
@@ -201,4 +240,6 @@ def compile_field(field: nn.Module, training: bool = False) -> CompiledField:
     CompiledField
         Same call signature and results; an already wrapped field is returned as is.
     """
-    return field if isinstance(field, CompiledField) else CompiledField(field, training)
+    if isinstance(field, CompiledField):
+        return field
+    return CompiledField(field, training, graphs=graphs, plans=plans, device=device)

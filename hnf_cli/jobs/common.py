@@ -149,12 +149,18 @@ COMPILE_BREAK_EVEN = 10**7
 a few seconds from inductor's disk cache; measured in docs/commands.md)."""
 
 
-def compile_wanted(compile_field: bool | None, evaluations: int) -> bool:
-    """``--compile`` / ``--no-compile`` as given, else (None, the default) whether a job of about
-    ``evaluations`` field evaluations is above :data:`COMPILE_BREAK_EVEN` and a working C++
-    compiler is found (:func:`~hnf_cli.fields.compiled.compiler_available`)."""
+def compile_wanted(compile_field: bool | None, evaluations: int, field: Any = None, device: Any = "cpu",
+                   graph: str = "forward") -> bool:
+    """``--compile`` / ``--no-compile`` as given, else (None, the default) whether compiling
+    ``graph`` for about ``evaluations`` field evaluations pays for itself on ``field``
+    (:func:`~hnf_cli.fields.compile_policy.plan_graphs`); without a field, whether the job is
+    above :data:`COMPILE_BREAK_EVEN` and a working C++ compiler is found."""
     if compile_field is not None:
         return bool(compile_field)
+    if field is not None:
+        from hnf_cli.fields.compile_policy import plan_graphs
+
+        return plan_graphs(field, {graph: evaluations}, device)[graph].compile
     if evaluations <= COMPILE_BREAK_EVEN:
         return False
     from hnf_cli.fields.compiled import compiler_available
@@ -175,19 +181,53 @@ def evaluations_per_point(method: str, *, k: int, samples: int = 1, dim: int = 3
     return 1
 
 
+def operator_work(method: str, points: int, *, k: int, samples: int = 1, dim: int = 3,
+                  curvature: bool = False) -> dict[str, int]:
+    """Field evaluations of an operator at ``points`` points, per compiled graph: ``forward``
+    (gradient-free: polyfit, fd, sfd) and ``gradient`` (the closed-form gradient: ad, gad)."""
+    per_point = evaluations_per_point(method, k=k, samples=samples, dim=dim, curvature=curvature)
+    graph = "gradient" if method in ("ad", "gad") and not curvature else "forward"
+    return {graph: points * per_point}
+
+
+def add_work(*works: dict[str, int]) -> dict[str, int]:
+    """The sum of per-graph evaluation counts."""
+    total: dict[str, int] = {}
+    for work in works:
+        for graph, count in work.items():
+            total[graph] = total.get(graph, 0) + int(count)
+    return total
+
+
 def is_compiled(field) -> bool:
-    """Whether ``field`` evaluates through torch.compile (wrapped, and compilation has not failed)."""
-    return hasattr(field, "fallback_reason") and field.fallback_reason is None
+    """Whether ``field`` evaluates any graph through torch.compile (and compilation has not failed)."""
+    return bool(getattr(field, "graphs", None)) and getattr(field, "fallback_reason", None) is None
 
 
-def maybe_compiled(field, enabled: bool | None, evaluations: int = 0):
-    """``field`` wrapped by :func:`~hnf_cli.fields.compiled.compile_field` when
-    :func:`compile_wanted` says so."""
-    if not compile_wanted(enabled, evaluations):
-        return field
+def compile_report(field) -> dict[str, Any]:
+    """Per graph: compiled or not, why, the compilation's measured seconds (empty for a plain field)."""
+    return field.compile_report() if hasattr(field, "compile_report") else {}
+
+
+def maybe_compiled(field, enabled: bool | tuple[str, ...] | None, evaluations: int | dict[str, int] = 0,
+                   device: Any = "cpu"):
+    """``field`` wrapped by :func:`~hnf_cli.fields.compiled.compile_field` with the graphs that
+    pay for their compilation (:func:`~hnf_cli.fields.compile_policy.plan_graphs`, from
+    ``evaluations``: a count of gradient-free evaluations or ``{graph: count}``); ``enabled``
+    True (``--compile``) compiles every graph, a tuple those graphs, False none."""
+    from hnf_cli.fields.compile_policy import GRAPHS, GraphPlan, plan_graphs
     from hnf_cli.fields.compiled import compile_field
 
-    return compile_field(field)
+    work = evaluations if isinstance(evaluations, dict) else {"forward": int(evaluations)}
+    if enabled is False or enabled == ():
+        return field
+    if enabled is True or isinstance(enabled, tuple):
+        graphs = GRAPHS if enabled is True else enabled
+        plans = {g: GraphPlan(g, work.get(g, 0), g in graphs, "--compile" if enabled is True else "chosen by the run")
+                 for g in GRAPHS}
+        return compile_field(field, graphs=graphs, plans=plans, device=device)
+    plans = plan_graphs(field, work, device)
+    return compile_field(field, graphs=tuple(g for g, p in plans.items() if p.compile), plans=plans, device=device)
 
 
 # --------------------------------------------------------------------------- reference meshes
@@ -232,7 +272,7 @@ def load_truth(ckpt: Any, mesh: Path, n_points: int, seed: int, device: Any, rep
 
 def prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], force: bool, device: str,
                      eval_points: int, seed: int, reporter: Reporter, show_status: bool,
-                     compile_field: bool | None = None, evaluations: int = 0,
+                     compile_field: bool | None = None, evaluations: int | dict[str, int] = 0,
                      source: Any = None) -> tuple[Any, Any, Any]:
     """Checks and loading shared by evaluate and sweep-sigma: (checkpoint, truth, device);
     ``evaluations`` is the job's rough count of field evaluations (for the automatic --compile);
@@ -246,7 +286,7 @@ def prepare_mesh_job(checkpoint: Path, mesh: Path, outputs: tuple[Path, ...], fo
         raise HnfFileNotFoundError(f"mesh {mesh} does not exist; check the path")
     torch_device = resolve_device(device)
     ckpt = load_source(checkpoint, torch_device, options=source)
-    ckpt.field = maybe_compiled(ckpt.field, compile_field, evaluations)
+    ckpt.field = maybe_compiled(ckpt.field, compile_field, evaluations, torch_device)
     truth = load_truth(ckpt, mesh, eval_points, seed, torch_device, reporter, show_status)
     return ckpt, truth, torch_device
 
@@ -294,15 +334,58 @@ def choose_sigma(ckpt: Any, opts: Any, target: str, reporter: Reporter, device: 
 
     if opts.sigma_mode == "fixed" or METHODS[opts.method].parameter != "sigma":
         return opts, None
+    if getattr(opts, "reference", None) is not None:
+        return _reference_sigma(ckpt, opts, target, reporter, device)
     adaptive = opts.sigma_mode == "adaptive"
     low, high = field_ladder(ckpt.config, target)
-    search = SigmaSearch(target=target, low=low, high=high, points=1024 if adaptive else 512, k=opts.k,
-                         sampler=opts.sampler, degree=opts.degree if target == "normals" else 2, method=opts.method,
+    # the search's samples: the user's, else its own (the paper's, as it was calibrated with)
+    samples = {name: value for name, value in (("k", opts.k), ("sampler", opts.sampler)) if value is not None}
+    search = SigmaSearch(target=target, low=low, high=high, points=1024 if adaptive else 512, **samples,
+                         degree=opts.degree if target == "normals" else 2, method=opts.method,
                          seed=opts.seed, per_point=adaptive)
     with reporter.status(f"choosing sigma ({opts.sigma_mode}, {target})"):
         choice = cached_select_sigma(ckpt.field, ckpt.sha256, search, dim=ckpt.config.dim, device=device)
     if choice.cached:
         reporter.note(f"sigma {choice.sigma:.4g} ({opts.sigma_mode}, {target}) from the cache")
+    for note in choice.warnings:
+        reporter.warn(note)
+    return replace(opts, sigma=choice.sigma), choice
+
+
+def _reference_sigma(ckpt: Any, opts: Any, target: str, reporter: Reporter, device: Any) -> tuple[Any, Any]:
+    """``--sigma auto --reference``: sigma by agreement with the reference (the training mesh for
+    ``source``; a warning and the fixed default where it is missing or changed)."""
+    from dataclasses import replace
+
+    import torch
+
+    from hnf_cli.evaluation.reference import read_reference
+    from hnf_cli.methods import METHODS
+    from hnf_cli.operators.reference_sigma import ReferenceSearch, cached_select_sigma_from_reference
+
+    reference = read_reference(opts.reference, ckpt, seed=opts.seed)
+    default = METHODS["polyfit"].default if target == "normals" else METHODS["polyfit"].curvature_default
+    if reference is None:
+        recorded = (ckpt.source or {}).get("path")
+        reporter.warn(f"--reference source: the training mesh this checkpoint records ({recorded}) is missing or has "
+                      f"changed (sha256), so sigma stays at the fixed default {default:g}")
+        return replace(opts, sigma=default, sigma_mode="fixed", reference=None), None
+    if reference.normals is None and reference.mean_curvature is None:
+        # measured (docs/choosing-sigma.md#against-a-reference): normals estimated from a noisy cloud pull the
+        # choice to sigma several times too large, worse than the fixed default on every shared mesh
+        reporter.warn(f"--reference {opts.reference}: a point cloud without normals cannot choose sigma reliably "
+                      f"(PCA normals of noisy points favour too large a sigma), so sigma stays at the fixed default "
+                      f"{default:g}; pass a mesh or a point cloud with normals")
+        return replace(opts, sigma=default, sigma_mode="fixed", reference=None), None
+    search = ReferenceSearch(target=target, k=opts.k, sampler=opts.sampler, seed=opts.seed,
+                             degree=opts.degree if target == "normals" else 2)
+    points = torch.from_numpy(reference.points).float().to(device)
+    with reporter.status(f"choosing sigma against the reference ({target})"):
+        choice = cached_select_sigma_from_reference(ckpt.field, ckpt.sha256, points, reference.normals,
+                                                    reference.mean_curvature, search=search,
+                                                    reference=reference.description)
+    if choice.cached:
+        reporter.note(f"sigma {choice.sigma:.4g} (auto against the reference, {target}) from the cache")
     for note in choice.warnings:
         reporter.warn(note)
     return replace(opts, sigma=choice.sigma), choice

@@ -10,17 +10,20 @@ from typing import Any
 
 import numpy as np
 
-from hnf_cli.errors import HnfUsageError
+from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.jobs.common import (
     BYTES_PER_VOXEL,
     SILENT,
     Reporter,
+    add_work,
     check_memory,
     check_seed,
+    compile_report,
+    operator_work,
     prepare_mesh_job,
     require_positive,
 )
-from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS
+from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, PAPER_SAMPLES, fit_samples
 
 
 @dataclass
@@ -50,7 +53,8 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
                         sigma: float = METHODS["polyfit"].default, gad_sigma: float = METHODS["gad"].default,
                         h: float = METHODS["fd"].default, sfd_h: float = METHODS["sfd"].default,
                         curvature_sigma: float = METHODS["polyfit"].curvature_default,
-                        curvature_h: float = METHODS["fd"].curvature_default, k: int = 256, sampler: str = "iid",
+                        curvature_h: float = METHODS["fd"].curvature_default, k: int | None = None,
+                        sampler: str | None = None,
                         degree: int = 1, eval_points: int = 2**18, surface: bool = True, mc_resolution: int = 256,
                         fscore_tau: float = 0.005, output: Path | None = None, chunk: int | None = None,
                         seed: int = 0, device: str = "cpu", compile_field: bool | None = None, force: bool = False,
@@ -82,15 +86,20 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
     if surface:
         check_memory(f"--mc-resolution {mc_resolution}", mc_resolution**3 * BYTES_PER_VOXEL,
                      "use a lower --mc-resolution (256 is the default) or --no-surface")
-    if "polyfit" in method_list or "polyfit" in curv_list or "gad" in method_list:
+    if k is not None and ("polyfit" in method_list or "polyfit" in curv_list or "gad" in method_list):
         check_fit_k(k, 2 if "polyfit" in curv_list or degree == 2 else 1, option="--k")
     out = Path(output) if output is not None else Path(f"{checkpoint.stem}-eval.json")
     md_path = out.with_suffix(".md")
     started = time.perf_counter()
     n_tasks = len(method_list) + len(curv_list)
+    work = add_work(*(operator_work(METHODS[m].base, eval_points, k=fit_samples(
+                        "gad" if m == "gad" else "quadratic" if degree == 2 else "linear", sampler, k)[1],
+                        samples=METHODS[m].samples) for m in method_list),
+                    *(operator_work(m, eval_points, k=fit_samples("quadratic", sampler, k)[1], curvature=True)
+                      for m in curv_list),
+                    {"forward": mc_resolution**3 if surface else 0})
     ckpt, truth, torch_device = prepare_mesh_job(checkpoint, mesh, (out, md_path), force, device, eval_points,
-                                                 seed, reporter, True, compile_field, eval_points * k * n_tasks,
-                                                 source=source)
+                                                 seed, reporter, True, compile_field, work, source=source)
     settings = MethodSettings(polyfit_sigma=sigma, gad_sigma=gad_sigma, fd_h=h, sfd_h=sfd_h,
                               curvature_sigma=curvature_sigma, curvature_h=curvature_h, k=k, sampler=sampler,
                               degree=degree, seed=seed, chunk=chunk)
@@ -117,6 +126,7 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
         with reporter.status("marching cubes, Chamfer and F-score"):
             report["surface"] = surface_metrics(ckpt.field, ref, faces, resolution=mc_resolution, tau=fscore_tau,
                                                 seed=seed, device=torch_device)
+    report["compile"] = compile_report(ckpt.field)
     report["seconds"] = time.perf_counter() - started
     markdown = markdown_table(rows, title=f"{checkpoint.name} vs {mesh.name} ({len(truth.points)} points)")
     if surface:
@@ -149,10 +159,11 @@ class SweepReport:
 
 
 def sweep_sigma(checkpoint: str | Path, mesh: str | Path | None = None, *, target: str = "normals",
-                method: str = "polyfit", k: int = 256, sampler: str = "iid", degree: int = 1, fine: int = 20,
+                method: str = "polyfit", k: int | None = None, sampler: str | None = None, degree: int = 1,
+                fine: int = 20,
                 eval_points: int = 8192, output: Path | None = None, chunk: int | None = None, seed: int = 0,
                 device: str = "cpu", compile_field: bool | None = None, force: bool = False,
-                reporter: Reporter = SILENT, source: Any = None) -> SweepReport:
+                reporter: Reporter = SILENT, source: Any = None, reference: str | None = None) -> SweepReport:
     """Telescopic search of an operator's sigma (or FD's h) against ``mesh``'s ground truth, beside
     the ground-truth-free criterion of ``--sigma auto`` (:mod:`hnf_cli.operators.bandwidth`) for the
     sigma operators; without ``mesh`` the criterion alone (its choice is then ``best``).
@@ -181,18 +192,20 @@ def sweep_sigma(checkpoint: str | Path, mesh: str | Path | None = None, *, targe
         raise HnfUsageError(f"--fine must be >= 0, got {fine}")
     check_options(OperatorOptions(k=k, sampler=sampler, degree=degree, chunk=chunk, seed=seed))
     check_seed(seed)
-    if method in ("polyfit", "gad"):
+    if k is not None and method in ("polyfit", "gad"):
         check_fit_k(k, 2 if target == "curvature" or degree == 2 else 1, option="--k")
     out = Path(output) if output is not None else Path(f"{checkpoint.stem}-sweep-{target}-{method}.json")
     png = out.with_suffix(".png")
     if mesh is None:
         return _criterion_only(checkpoint, target, method, k, sampler, degree, seed, device, out, png, force,
-                               reporter, source)
+                               reporter, source, reference)
     started = time.perf_counter()
+    operator = "gad" if method == "gad" else ("quadratic" if target == "curvature" or degree == 2 else "linear")
     # the telescopic search evaluates about a dozen candidate lengths
-    per_point = k if method in ("polyfit", "gad") else 6
+    work = operator_work(METHODS[method].base, 12 * eval_points, k=fit_samples(operator, sampler, k)[1],
+                         samples=METHODS[method].samples, curvature=target == "curvature")
     ckpt, truth, _ = prepare_mesh_job(checkpoint, mesh, (out, png), force, device, eval_points, seed, reporter,
-                                      False, compile_field, 12 * eval_points * per_point, source=source)
+                                      False, compile_field, work, source=source)
     settings = MethodSettings(k=k, sampler=sampler, degree=degree, seed=seed, chunk=chunk)
     criterion = "ang_deg" if target == "normals" else "rre_mean"
     evaluate_one = evaluate_normals if target == "normals" else evaluate_curvature
@@ -212,10 +225,10 @@ def sweep_sigma(checkpoint: str | Path, mesh: str | Path | None = None, *, targe
               "best": result.best, "best_score": result.best_score, "bracket": result.bracket,
               "coarse_grid": list(grid), "curve": [{"value": v, "score": sc} for v, sc in result.curve],
               "rows": rows, "eval_points": len(truth.points), "settings": settings_dict(settings),
-              "seconds": time.perf_counter() - started}
+              "compile": compile_report(ckpt.field), "seconds": time.perf_counter() - started}
     choice = None
     if parameter == "sigma":
-        choice = _criterion(ckpt, target, method, k, sampler, degree, seed, device, reporter)
+        choice = _criterion(ckpt, target, method, k, sampler, degree, seed, device, reporter, reference)
         report["sigma_criterion"] = choice.report()
     write_json_report(out, report, force=force)
     with atomic_output(png, force=force) as tmp:
@@ -228,18 +241,24 @@ def sweep_sigma(checkpoint: str | Path, mesh: str | Path | None = None, *, targe
 
 
 def _criterion(ckpt: Any, target: str, method: str, k: int, sampler: str, degree: int, seed: int, device: str,
-               reporter: Reporter) -> Any:
-    """The ``--sigma auto`` criterion's curve and choice on a loaded checkpoint (cached)."""
+               reporter: Reporter, reference: str | None = None) -> Any:
+    """The ``--sigma auto`` criterion's curve and choice on a loaded checkpoint (cached); against
+    ``reference`` where one is given."""
     from hnf_cli.jobs.common import choose_sigma
     from hnf_cli.point_queries import OperatorOptions
 
-    opts = OperatorOptions(method=method, k=k, sampler=sampler, degree=degree, seed=seed, sigma_mode="auto")
-    return choose_sigma(ckpt, opts, target, reporter, device)[1]
+    opts = OperatorOptions(method=method, k=k, sampler=sampler, degree=degree, seed=seed, sigma_mode="auto",
+                           reference=reference)
+    choice = choose_sigma(ckpt, opts, target, reporter, device)[1]
+    if choice is None:
+        raise HnfError(f"--reference {reference}: no reference to choose sigma against (the training mesh the "
+                       "checkpoint records is missing or has changed)")
+    return choice
 
 
 def _criterion_only(checkpoint: Path, target: str, method: str, k: int, sampler: str, degree: int, seed: int,
                     device: str, out: Path, png: Path, force: bool, reporter: Reporter,
-                    source: Any = None) -> SweepReport:
+                    source: Any = None, reference: str | None = None) -> SweepReport:
     """sweep-sigma without a mesh: the criterion against sigma, its choice, JSON + PNG."""
     from hnf_cli.evaluation.sweep import plot_sweep
     from hnf_cli.interop.sources import load_source
@@ -252,12 +271,15 @@ def _criterion_only(checkpoint: Path, target: str, method: str, k: int, sampler:
     started = time.perf_counter()
     torch_device = resolve_device(device)
     ckpt = load_source(checkpoint, torch_device, options=source)
-    choice = _criterion(ckpt, target, method, k, sampler, degree, seed, torch_device, reporter)
+    choice = _criterion(ckpt, target, method, k, sampler, degree, seed, torch_device, reporter, reference)
     score = min((c for c in choice.criterion if np.isfinite(c)), default=float("nan"))
     report = {"checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "mesh": None, "target": target,
               "method": method, "parameter": "sigma", "criterion": "sigma_criterion", "best": choice.sigma,
-              "best_score": score, "sigma_criterion": choice.report(), "settings": {"k": k, "sampler": sampler,
-              "degree": degree, "seed": seed}, "seconds": time.perf_counter() - started}
+              "best_score": score, "sigma_criterion": choice.report(), "settings": {
+                  # the criterion's samples: the given ones, else its own (the paper's)
+                  "k": PAPER_SAMPLES[1] if k is None else k,
+                  "sampler": PAPER_SAMPLES[0] if sampler is None else sampler,
+                  "degree": degree, "seed": seed}, "seconds": time.perf_counter() - started}
     write_json_report(out, report, force=force)
     with atomic_output(png, force=force) as tmp:
         plot_sweep(None, str(tmp), xlabel="sigma (normalised frame)", ylabel="", criterion=choice,

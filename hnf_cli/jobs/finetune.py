@@ -12,10 +12,11 @@ from hnf_cli.jobs.common import (
     SILENT,
     Reporter,
     check_seed,
-    compile_wanted,
+    compile_report,
     evaluations_per_point,
     finish_resume_state,
     load_truth,
+    maybe_compiled,
     resolve_device,
     resume_state_path,
 )
@@ -45,7 +46,7 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
                    mesh: Path | None = None, eval_points: int = 8192, plot: Path | None = None,
                    resume: bool = False, save_every: int = 100, seed: int = 0, device: str = "cpu",
                    compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT,
-                   source: Any = None) -> FinetuneReport:
+                   source: Any = None, reference: str | None = None) -> FinetuneReport:
     """Fine-tune the field of ``checkpoint`` (M) with loss |F - M|^2 + lam ||grad_AD F - grad_hat M||^2.
 
     One ensemble member per sigma (``target="polyfit"``) or FD step h (``"fd"``), lengths in
@@ -54,9 +55,9 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     (else by agreement with M's polynomial-fit normals). ``plot`` writes each member's error
     against wall time as a PNG. ``steps``, ``warmup``, ``weight_average``, ``lam``,
     ``surface_weight`` and ``jitter`` default (None) to
-    :class:`~hnf_cli.training.finetune.FinetuneConfig`'s; ``compile_field`` None compiles when the
-    targets' field evaluations exceed :data:`~hnf_cli.jobs.common.COMPILE_BREAK_EVEN` and a C++
-    compiler works.
+    :class:`~hnf_cli.training.finetune.FinetuneConfig`'s; ``compile_field`` None compiles M's
+    evaluations and the members' steps where each repays its compilation
+    (:func:`~hnf_cli.fields.compile_policy.plan_graphs`, :func:`~hnf_cli.fields.compile_policy.plan_training`).
     """
     from hnf_cli.fields.checkpoint import save_checkpoint
     from hnf_cli.interop.sources import load_source
@@ -91,9 +92,10 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
         from hnf_cli.jobs.common import choose_sigma
         from hnf_cli.methods import OperatorOptions
 
-        opts = OperatorOptions(method="polyfit", k=k, sampler=sampler, seed=seed, sigma_mode="auto")
-        _, choice = choose_sigma(parent, opts, "normals", reporter, torch_device)
-        chosen = tuple(choice.sigma if i in auto else value for i, value in enumerate(config.sigmas))
+        opts = OperatorOptions(method="polyfit", k=k, sampler=sampler, seed=seed, sigma_mode="auto",
+                               reference=reference)
+        auto_opts, choice = choose_sigma(parent, opts, "normals", reporter, torch_device)
+        chosen = tuple(auto_opts.sigma if i in auto else value for i, value in enumerate(config.sigmas))
         config = replace(config, sigmas=tuple(dict.fromkeys(chosen))).validated()
     state = resume_state_path(output, resume, save_every, reporter)
     settings = {"parent_sha256": parent.sha256, "mesh": None if mesh is None else str(mesh),
@@ -105,9 +107,10 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
             if step % 5 == 0 or step == config.steps:
                 update(member * config.steps + step, loss=value_term + config.lam * gradient_term)
 
+        evaluator = maybe_compiled(parent.field.eval(), compile_field, _evaluator_work(config), torch_device)
         result = finetune(parent, config, reference=reference, progress=progress, status=reporter.note,
-                          state_path=state, save_every=save_every, settings=settings,
-                          compile_field=compile_wanted(compile_field, _target_evaluations(config)))
+                          state_path=state, save_every=save_every, settings=settings, evaluator=evaluator,
+                          compile_steps="auto" if compile_field is None else compile_field)
     sha = save_checkpoint(finetuned_checkpoint(result, parent), output, force=force)
     finish_resume_state(state)
     summary = result.to_dict()
@@ -119,6 +122,8 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
               "members": [{m["parameter"]: m["value"], "ad_angle_deg": m["error"], "seconds": m["seconds"],
                            "seconds_per_step": m["seconds_per_step"], "curve": m["curve"]}
                           for m in summary["members"]]}
+    report["compile"] = {"targets": compile_report(evaluator),
+                         "steps": [m.compile for m in result.members]}
     if choice is not None:
         report["sigma_selection"] = choice.report()
     if plot is not None:
@@ -130,7 +135,7 @@ def finetune_field(checkpoint: str | Path, output: str | Path = "tuned.ckpt", *,
     return FinetuneReport(output=output, sha256=sha, result=result, report=report)
 
 
-def _target_evaluations(config: Any) -> int:
-    """Field evaluations of the members' targets (the job's bulk of gradient-free evaluations)."""
+def _evaluator_work(config: Any) -> dict[str, int]:
+    """Gradient-free evaluations of M: the members' targets (the bulk) and the pool's search."""
     per_point = evaluations_per_point("polyfit" if config.target == "polyfit" else "fd", k=config.k)
-    return len(config.members) * config.pool_size * per_point
+    return {"forward": len(config.members) * config.pool_size * per_point}

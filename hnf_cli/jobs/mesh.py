@@ -26,14 +26,15 @@ from hnf_cli.errors import HnfUsageError
 from hnf_cli.jobs.common import (
     SILENT,
     Reporter,
+    add_work,
     check_non_finite,
     check_reference_mesh,
     check_seed,
-    compile_wanted,
-    evaluations_per_point,
+    compile_report,
     is_compiled,
     maybe_compiled,
     non_finite_rows,
+    operator_work,
     resolve_device,
     source_frame,
 )
@@ -42,21 +43,21 @@ from hnf_cli.methods import CURVATURE_METHODS, GRADIENT_METHODS, OperatorOptions
 MESH_NORMALS: tuple[str, ...] = (*sorted(GRADIENT_METHODS), "mesh")
 """``--normals`` choices: an operator, or ``mesh`` for the mesh's own area-weighted normals."""
 MESH_CURVATURES: tuple[str, ...] = ("none", "mean", "gaussian", "principal")
-MESH_SAMPLER, MESH_K = "sobol", 128
-"""The fit's samples per vertex. Chosen on the demo torus field (exact normals, 8192 surface
-points, seed 3; not the bunny the docs report): iid k = 256 0.370 deg in 7.4 s, Sobol
-k = 128 0.327 deg in 4.3 s, Sobol k = 64 0.411 deg, shared k = 64 0.376 deg in 2.9 s."""
 
 
-def expected_evaluations(options: MeshOptions) -> int:
-    """Field evaluations a mesh job will make, roughly: marching cubes near the surface (about
-    15 % of the grid for a shape filling the cube) and the operators at about 3 R^2 vertices."""
+def expected_evaluations(options: MeshOptions) -> dict[str, int]:
+    """Field evaluations a mesh job will make per compiled graph, roughly: marching cubes near
+    the surface (about 15 % of the grid for a shape filling the cube) and the operators at
+    about 3 R^2 vertices."""
     r, op = options.resolution, options.operator
-    per_vertex = 0 if options.normals == "mesh" else evaluations_per_point(options.normals, k=op.k,
-                                                                            samples=op.samples)
+    vertices = 3 * r**2
+    works = [{"forward": int(0.15 * r**3)}]
+    if options.normals != "mesh":
+        normals = replace(op, method=options.normals).resolved()
+        works.append(operator_work(options.normals, vertices, k=normals.k, samples=op.samples))
     if options.curvature != "none":
-        per_vertex += evaluations_per_point(options.curvature_method, k=op.k, curvature=True)
-    return int(0.15 * r**3 + 3 * r**2 * per_vertex)
+        works.append(operator_work(options.curvature_method, vertices, k=op.resolved("quadratic").k, curvature=True))
+    return add_work(*works)
 
 
 @dataclass(frozen=True)
@@ -76,8 +77,11 @@ class MeshOptions:
     """Colour the vertices by curvature (when one is computed)."""
     block: int = 8  # geometry.extraction.DEFAULT_BLOCK (not imported: this module stays torch-free)
     """Cells per marching-cubes block and axis: memory is about (block + 1)^3 values at a time."""
-    operator: OperatorOptions = field(default_factory=lambda: OperatorOptions(k=MESH_K, sampler=MESH_SAMPLER))
-    """sigma, h, k, sampler, seed, chunk, max_memory_mb of the normals / curvature operator."""
+    curvature_sigma: float | None = None
+    """The curvature's sigma where it differs from the normals' (``--sigma auto`` chooses each)."""
+    operator: OperatorOptions = field(default_factory=OperatorOptions)
+    """sigma, h, k, sampler, seed, chunk, max_memory_mb of the normals / curvature operator (k and
+    sampler None: each fit's default, :data:`~hnf_cli.methods.FIT_SAMPLES`)."""
 
     @property
     def curvature_method(self) -> str:
@@ -135,8 +139,8 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
 
     ``output`` ends in .ply, .obj, .off or .glb (default ``CKPT-mesh.ply``); the report goes
     to ``OUTPUT.report.json``. Nothing is written when anything fails. ``compile_field``
-    None (the default) compiles the field when :func:`expected_evaluations` exceeds
-    :data:`~hnf_cli.jobs.common.COMPILE_BREAK_EVEN` (256^3 with the default fit: yes; 128^3: no).
+    None (the default) compiles each graph whose share of :func:`expected_evaluations` repays
+    its compilation (:func:`~hnf_cli.fields.compile_policy.plan_graphs`).
 
     Examples
     --------
@@ -170,8 +174,8 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
         raise HnfUsageError(f"hnf mesh needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
     plain_field = ckpt.field
     auto = compile_field is None
-    compile_field = compile_wanted(compile_field, expected_evaluations(options))
-    ckpt.field = maybe_compiled(ckpt.field, compile_field)
+    ckpt.field = maybe_compiled(ckpt.field, compile_field, expected_evaluations(options), torch_device)
+    compile_field = tuple(sorted(getattr(ckpt.field, "graphs", ())))  # what every Dask worker compiles too
     seconds: dict[str, float] = {}
     started = time.perf_counter()
     engine: dict[str, Any] = {"engine": "local"}
@@ -198,6 +202,7 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
         seconds["snap"] = time.perf_counter() - t0
     mesh_normals = vertex_normals(vertices, faces)
     normals, scalars = mesh_normals, {}
+    options, choices = _auto_sigma(ckpt, options, torch_device, reporter)
     if options.normals != "mesh" or options.curvature != "none":
         normals, scalars, timing = _vertex_derivatives(ckpt, vertices, options, torch_device, reporter)
         normals = mesh_normals if options.normals == "mesh" else normals
@@ -217,12 +222,18 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
         "euler_characteristic": int(surface.euler_number), "resolution": options.resolution,
         "extraction": {**asdict(stats), **engine}, "snap": snap, "normals": options.normals,
         "curvature": options.curvature,
-        "settings": {**options.operator.to_attrs(), "method": options.normals,
-                     **({"curvature_method": options.curvature_method} if options.curvature != "none" else {})},
+        "settings": {**replace(options.operator, method=options.normals if options.normals != "mesh" else
+                               "polyfit").resolved().to_attrs(), "method": options.normals,
+                     **({"curvature_method": options.curvature_method,
+                         "curvature_sampler": options.operator.resolved("quadratic").sampler,
+                         "curvature_k": options.operator.resolved("quadratic").k}
+                        if options.curvature != "none" else {})},
         "device": str(torch_device), "frame": "source (mesh) frame; sigma and h in the normalised frame",
-        "compiled": is_compiled(ckpt.field),
+        "compiled": is_compiled(ckpt.field), "compile": compile_report(ckpt.field),
         "compile_choice": "auto" if auto else "given", "non_finite_vertices": non_finite, **source_frame(ckpt),
     }
+    if choices:
+        report["sigma_selection"] = {target: choice.report() for target, choice in choices.items()}
     if reference is not None:
         t0 = time.perf_counter()
         with reporter.status("comparing with the reference mesh"):
@@ -233,6 +244,27 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
     write_json_report(report_path, report, force=force)
     report["report"] = str(report_path)
     return MeshReport(output, report_path, source_vertices, faces, normals, scalars, report)
+
+
+def _auto_sigma(ckpt: Any, options: MeshOptions, device: Any, reporter: Reporter) -> tuple[MeshOptions, dict]:
+    """``--sigma auto``: the normals' sigma (and, with a curvature, the curvature's, kept in
+    :attr:`MeshOptions.curvature_sigma`) chosen as ``hnf normals`` / ``curvature`` choose them."""
+    from hnf_cli.jobs.common import choose_sigma
+
+    if options.operator.sigma_mode != "auto":
+        return options, {}
+    choices: dict[str, Any] = {}
+    operator, curvature_sigma = options.operator, None
+    if options.normals != "mesh":
+        operator, choices["normals"] = choose_sigma(ckpt, replace(options.operator, method="polyfit"), "normals",
+                                                    reporter, device)
+    if options.curvature != "none":
+        chosen, choices["curvature"] = choose_sigma(ckpt, replace(options.operator, method="polyfit"), "curvature",
+                                                    reporter, device)
+        curvature_sigma = chosen.sigma
+    choices = {k: v for k, v in choices.items() if v is not None}
+    return replace(options, operator=replace(operator, sigma_mode="fixed", reference=None),
+                   curvature_sigma=curvature_sigma), choices
 
 
 def _vertex_derivatives(ckpt: Any, vertices: np.ndarray, options: MeshOptions, device: Any,
@@ -256,8 +288,10 @@ def _vertex_derivatives(ckpt: Any, vertices: np.ndarray, options: MeshOptions, d
     if options.curvature != "none":
         t0 = time.perf_counter()
         with reporter.bar(f"{options.curvature} curvature", len(points)) as update:
+            sigma = options.curvature_sigma if options.curvature_sigma is not None else options.operator.sigma
             out = compute_curvature(ckpt.field, points, options.curvature,
-                                    replace(options.operator, method=options.curvature_method), progress=update)
+                                    replace(options.operator, method=options.curvature_method, sigma=sigma),
+                                    progress=update)
         value = to_source_frame(ckpt, points, out, options.curvature)[1][QUANTITY_DATASET[options.curvature]]
         if options.curvature == "principal":
             scalars["k1"], scalars["k2"] = value[:, 0], value[:, 1]

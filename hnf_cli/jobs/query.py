@@ -21,10 +21,11 @@ from hnf_cli.jobs.common import (
     check_reference_mesh,
     check_seed,
     choose_sigma,
-    evaluations_per_point,
+    compile_report,
     is_compiled,
     maybe_compiled,
     non_finite_rows,
+    operator_work,
     resolve_device,
     source_frame,
     warn_if_other_mesh,
@@ -93,6 +94,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         compute_normals,
         gradient_norm_stats,
         query_points,
+        resolved_options,
         to_source_frame,
     )
 
@@ -123,12 +125,13 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     started = time.perf_counter()
     if points is not None:  # read first: the number of points decides the automatic --compile
         pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
-    per_point = evaluations_per_point(opts.method, k=opts.k, samples=opts.samples, dim=ckpt.config.dim,
-                                      curvature=quantity is not None)
-    ckpt.field = maybe_compiled(ckpt.field, compile_field, (n if points is None else len(pts)) * per_point)
+    work = operator_work(opts.method, n if points is None else len(pts), k=resolved_options(opts, quantity).k,
+                         samples=opts.samples, dim=ckpt.config.dim, curvature=quantity is not None)
+    ckpt.field = maybe_compiled(ckpt.field, compile_field, work, torch_device)
     if points is None:
         pts, origin = query_points(ckpt, points_path=points, n=n, seed=opts.seed, device=torch_device)
     opts, choice = choose_sigma(ckpt, opts, "curvature" if quantity else "normals", reporter, torch_device)
+    opts = resolved_options(opts, quantity)  # the sampler and k used, recorded in the report and the file
     point_sigma = None
     if choice is not None and opts.sigma_mode == "adaptive":
         from hnf_cli.operators.bandwidth import sigma_at
@@ -151,7 +154,7 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
         "command": kind, "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256,
         "output": out, "points": int(len(pts)), "points_from": origin,
         **({"quantity": quantity} if quantity else {}), "settings": opts.to_attrs(),
-        "device": str(torch_device), "compiled": is_compiled(ckpt.field),
+        "device": str(torch_device), "compiled": is_compiled(ckpt.field), "compile": compile_report(ckpt.field),
         "seconds": seconds, "points_per_second": len(pts) / max(seconds, 1e-9),
         "gradient_norm": gradient_norm_stats(results["gradient"]), "non_finite_points": non_finite,
         **source_frame(ckpt),

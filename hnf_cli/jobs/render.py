@@ -16,19 +16,24 @@ from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
 from hnf_cli.jobs.common import (
     SILENT,
     Reporter,
+    add_work,
     check_non_finite,
+    compile_report,
     maybe_compiled,
     non_finite_rows,
+    operator_work,
     require_positive,
     resolve_device,
     warn_if_other_mesh,
 )
-from hnf_cli.methods import METHODS
+from hnf_cli.methods import METHODS, fit_samples
 
 DEPTH_TOLERANCE = 0.02
 """Largest depth difference (normalised frame) between the field's and the mesh's hit for
 a pixel to be compared: beyond it they show different parts (silhouettes, missing parts)."""
 
+TRACE_EVALUATIONS_PER_RAY = 24
+"""Field evaluations of sphere tracing per ray, roughly (shrinking ray sets; the bunny at 512^2)."""
 TRACE_CHUNK = 2**16
 """Rays traced together by default."""
 
@@ -53,7 +58,7 @@ def method_title(method: str, settings: Any) -> str:
     if entry.parameter is None:
         return f"{entry.label} (autodiff)"
     if entry.parameter == "sigma":
-        return f"{entry.label} \u03c3={value:.3g} k={settings.k}"
+        return f"{entry.label} \u03c3={value:.3g} k={settings.samples(method).get('k')}"
     return f"{entry.label} h={value:.3g}"
 
 
@@ -85,9 +90,10 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
                  resolution: str | int = "512", up: str = "y", reference: Path | None = None,
                  error_max: float = 10.0, background: str = "white", sigma: float | str = METHODS["polyfit"].default,
                  gad_sigma: float = METHODS["gad"].default, h: float = METHODS["fd"].default,
-                 sfd_h: float = METHODS["sfd"].default, k: int = 256, sampler: str = "iid", degree: int = 1,
-                 chunk: int | None = None, seed: int = 0, device: str = "cpu", compile_field: bool | None = None,
-                 force: bool = False, reporter: Reporter = SILENT, source: Any = None) -> RenderReport:
+                 sfd_h: float = METHODS["sfd"].default, k: int | None = None, sampler: str | None = None,
+                 degree: int = 1, chunk: int | None = None, seed: int = 0, device: str = "cpu",
+                 compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT,
+                 source: Any = None) -> RenderReport:
     """Render a checkpoint's field shaded with each method's normals, side by side, to a PNG.
 
     The camera orbits the surface in the mesh frame (angles in degrees, ``distance`` in mesh
@@ -122,9 +128,10 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
         raise HnfUsageError(f"--elevation must be between -90 and 90 degrees, got {elevation}")
     if not math.isfinite(azimuth):
         raise HnfUsageError(f"--azimuth must be a finite angle, got {azimuth}")
-    check_sampler(sampler)
+    if sampler is not None:
+        check_sampler(sampler)
     check_degree(degree)
-    if k < 1 or "polyfit" in method_list:
+    if k is not None and (k < 1 or "polyfit" in method_list):
         check_fit_k(k, degree, option="--k")
     if chunk is not None and chunk < 1:
         raise HnfUsageError(f"--chunk must be positive, got {chunk}")
@@ -140,8 +147,14 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
     ckpt = load_source(checkpoint, torch_device, options=source)
     if ckpt.config.dim != 3:
         raise HnfUsageError(f"hnf render needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
-    # about a quarter of the pixels show the surface; the fit takes k evaluations at each
-    field = maybe_compiled(ckpt.field, compile_field, width * height // 4 * k * len(method_list))
+    # sphere tracing: about TRACE_EVALUATIONS_PER_RAY evaluations a ray; a quarter of the pixels
+    # show the surface, where each method runs once
+    hits = width * height // 4
+    work = add_work({"forward": width * height * TRACE_EVALUATIONS_PER_RAY},
+                    *(operator_work(m, hits, k=fit_samples("gad" if m == "gad" else "quadratic" if degree == 2
+                                                           else "linear", sampler, k)[1],
+                                    samples=METHODS[m].samples) for m in method_list))
+    field = maybe_compiled(ckpt.field, compile_field, work, torch_device)
     if reference is not None:  # read the mesh before the long work, so a bad file fails at once
         from hnf_cli.evaluation.ground_truth import load_mesh_arrays
 
@@ -171,7 +184,9 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
         from hnf_cli.jobs.common import choose_sigma
         from hnf_cli.methods import OperatorOptions
 
-        auto = OperatorOptions(method="polyfit", k=k, sampler=sampler, degree=degree, seed=seed, sigma_mode="auto")
+        # with a reference mesh, --sigma auto chooses against it (issue 34); without, from the field alone
+        auto = OperatorOptions(method="polyfit", k=k, sampler=sampler, degree=degree, seed=seed, sigma_mode="auto",
+                               reference=None if reference is None else str(reference))
         if "polyfit" in method_list:
             auto, choice = choose_sigma(ckpt, auto, "normals", reporter, torch_device)
         sigma = auto.sigma
@@ -195,7 +210,7 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
         shaded[method] = R.to_image(R.shade(normals, shade_mode, view=view, camera=camera, up=up), hit, width,
                                     height, bg)
         rows_report[method] = {"parameter": METHODS[method].parameter, "value": settings.value(method),
-                               "seconds": seconds, "non_finite_pixels": non_finite}
+                               **settings.samples(method), "seconds": seconds, "non_finite_pixels": non_finite}
 
     # ---- mesh reference and errors
     ref_report: dict[str, Any] | None = None
@@ -243,6 +258,7 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
                    **camera.describe()},
         "pixels_hit": int(hit.sum()), "trace": {**trace.stats(), "seconds": trace_seconds},
         "methods": rows_report, "settings": settings_dict(settings), "device": str(torch_device),
+        "compile": compile_report(field),
     }
     if choice is not None:
         report["sigma_selection"] = choice.report()

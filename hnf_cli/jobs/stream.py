@@ -41,7 +41,8 @@ class BlockJob:
     quantity: str | None
     options: Any  # OperatorOptions
     device: str = "cpu"
-    compiled: bool = False
+    compiled: tuple[str, ...] = ()
+    """The graphs compiled in every process (:data:`~hnf_cli.fields.compile_policy.GRAPHS`)."""
     source: Any = None  # SourceOptions of an imported field (hnf_cli.interop.sources)
     keep_uncertainty: bool = True  # the fit's uncertainty columns (HDF5 / Zarr outputs only)
 
@@ -189,13 +190,14 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
     from hnf_cli.jobs.common import (
         check_non_finite,
         choose_sigma,
-        compile_wanted,
-        evaluations_per_point,
+        compile_report,
+        maybe_compiled,
+        operator_work,
         resolve_device,
         source_frame,
     )
     from hnf_cli.jobs.query import QueryReport, output_attrs
-    from hnf_cli.point_queries import query_points
+    from hnf_cli.point_queries import query_points, resolved_options
 
     pin_mmap_threshold()  # peak RSS independent of the number of blocks
     if opts.sigma_mode == "adaptive":
@@ -205,6 +207,7 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
     ckpt = load_source(checkpoint, torch_device, options=field_source, max_memory_mb=opts.max_memory_mb)
     dim = ckpt.config.dim
     opts, choice = choose_sigma(ckpt, opts, "curvature" if quantity else "normals", reporter, torch_device)
+    opts = resolved_options(opts, quantity)  # every block uses, and the file records, the same samples
     if points is not None:
         source = open_points(points, dim=dim)
     else:
@@ -219,10 +222,11 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
                                 f"{-(-source.n // block)} blocks of {block}; use fewer shards or a smaller --chunk")
         check_output_space(out, hi - lo, dim, quantity)
         ranges = block_ranges(lo, hi, block)
-        per_point = evaluations_per_point(opts.method, k=opts.k, samples=opts.samples, dim=dim,
-                                          curvature=quantity is not None)
+        work = operator_work(opts.method, hi - lo, k=opts.k, samples=opts.samples, dim=dim,
+                             curvature=quantity is not None)
+        planned = maybe_compiled(ckpt.field, compile_field, work, torch_device)  # the graphs that pay, decided once
         job = BlockJob(str(checkpoint), ckpt.sha256, quantity, opts, str(torch_device),
-                       compile_wanted(compile_field, (hi - lo) * per_point), field_source,
+                       tuple(sorted(getattr(planned, "graphs", ()))), field_source,
                        keep_uncertainty=Path(out).suffix.lower() in (".h5", ".hdf5", ".zarr"))
         if workers is None and scheduler is None:
             _CHECKPOINTS[(job.checkpoint, job.sha256, job.device, job.compiled)] = _compiled(ckpt, job)
@@ -257,7 +261,8 @@ def stream_query(kind: str, checkpoint: Path, out: str, points: str | None, n: i
     report: dict[str, Any] = {
         "command": kind, "checkpoint": str(checkpoint), "checkpoint_sha256": ckpt.sha256, "output": out,
         "points": hi - lo, "points_from": source.origin, **({"quantity": quantity} if quantity else {}),
-        "settings": opts.to_attrs(), "device": str(torch_device), "compiled": job.compiled,
+        "settings": opts.to_attrs(), "device": str(torch_device), "compiled": bool(job.compiled),
+        "compile": compile_report(planned),
         "seconds": seconds, "points_per_second": (hi - lo) / max(seconds, 1e-9),
         "gradient_norm": grad.summary(), "non_finite_points": non_finite[0], **source_frame(ckpt),
         "streamed": {"input_streamed": source.streamed, "block": block, "blocks": len(ranges),

@@ -15,6 +15,7 @@ from collections.abc import Callable
 import torch
 
 from hnf_cli.errors import HnfUsageError
+from hnf_cli.methods import fit_samples
 from hnf_cli.operators.engine import check_points, run_chunked
 from hnf_cli.operators.polyfit import Derivatives, check_sigma
 from hnf_cli.operators.sampling import make_sampler
@@ -353,8 +354,8 @@ def gaussian_autodiff_gradient(
     points: torch.Tensor,
     *,
     sigma: float,
-    k: int = 256,
-    sampler: str = "iid",
+    k: int | None = None,
+    sampler: str | None = None,
     seed: int | None = None,
     generator: torch.Generator | None = None,
     chunk: int | None = None,
@@ -383,6 +384,7 @@ def gaussian_autodiff_gradient(
     """
     check_points(points)
     sigma = check_sigma(sigma)
+    sampler, k = fit_samples("gad", sampler, k)
     k = _check_count(k, "k")
     m = points.shape[1]
     smp = make_sampler(sampler, k, m, seed=seed, generator=generator, device=points.device, first_index=first_index)

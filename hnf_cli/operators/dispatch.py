@@ -53,8 +53,8 @@ def gradient(
     *,
     sigma: float | None = None,
     h: float | None = None,
-    k: int = 256,
-    sampler: str = "iid",
+    k: int | None = None,
+    sampler: str | None = None,
     seed: int | None = 0,
     degree: int = 1,
     samples: int | None = None,
@@ -114,7 +114,8 @@ def gradient(
             **chunking,
         )
     if method == "gad":
-        check_sampler(sampler)
+        if sampler is not None:
+            check_sampler(sampler)
         return gaussian_autodiff_gradient(
             field,
             points,
@@ -126,7 +127,8 @@ def gradient(
             **chunking,
         )
     if method == "polyfit":
-        check_sampler(sampler)
+        if sampler is not None:
+            check_sampler(sampler)
         return polyfit_gradient(
             field,
             points,
@@ -168,8 +170,8 @@ def curvature(
     *,
     sigma: float | None = None,
     h: float | None = None,
-    k: int = 256,
-    sampler: str = "iid",
+    k: int | None = None,
+    sampler: str | None = None,
     seed: int | None = 0,
     chunk: int | None = None,
     max_memory_mb: float | None = None,
@@ -222,7 +224,8 @@ def curvature(
 
     if method == "polyfit":
         s = _need(sigma, "sigma", method)
-        check_sampler(sampler)
+        if sampler is not None:
+            check_sampler(sampler)
 
         def post(c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             if c.shape[-1] != 1:

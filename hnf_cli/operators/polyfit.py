@@ -29,7 +29,7 @@ from typing import NamedTuple
 import torch
 
 from hnf_cli.errors import HnfUsageError
-from hnf_cli.methods import check_fit_k
+from hnf_cli.methods import check_fit_k, fit_samples
 from hnf_cli.operators.engine import check_points, run_chunked
 from hnf_cli.operators.sampling import OffsetSampler, make_sampler
 
@@ -198,8 +198,8 @@ def fit_chunked(
     points: torch.Tensor,
     *,
     sigma: float,
-    k: int,
-    sampler: str,
+    k: int | None,
+    sampler: str | None,
     seed: int | None,
     generator: torch.Generator | None,
     degree: int,
@@ -218,6 +218,8 @@ def fit_chunked(
     """
     check_points(points)
     sigma = check_sigma(sigma)
+    if degree in (1, 2):
+        sampler, k = fit_samples("linear" if degree == 1 else "quadratic", sampler, k)
     m = points.shape[1]
     if stencil is not None:
         if stencil.ndim != 2 or stencil.shape[1] != m:
@@ -277,8 +279,8 @@ def polyfit_jacobian(
     points: torch.Tensor,
     *,
     sigma: float,
-    k: int = 256,
-    sampler: str = "iid",
+    k: int | None = None,
+    sampler: str | None = None,
     seed: int | None = None,
     generator: torch.Generator | None = None,
     degree: int = 1,
@@ -299,9 +301,12 @@ def polyfit_jacobian(
     sigma
         Standard deviation of the sample offsets (length units, > 0).
     k
-        Samples per query; must exceed the number of fit coefficients.
+        Samples per query; must exceed the number of fit coefficients. None: the default of
+        the fit's degree (:data:`~hnf_cli.methods.FIT_SAMPLES`: 128 linear, 256 quadratic).
     sampler
-        ``"iid"``, ``"sobol"`` or ``"shared"`` (see :mod:`~hnf_cli.operators.sampling`).
+        One of :data:`~hnf_cli.operators.sampling.SAMPLERS` (see
+        :mod:`~hnf_cli.operators.sampling`); None: the degree's default (``sobol-antithetic``
+        linear, ``sobol`` quadratic). The paper's: ``"iid"`` with ``k=256``.
     seed, generator
         Randomness (at most one of them); results do not depend on ``chunk``.
     degree
@@ -357,8 +362,8 @@ def polyfit_gradient(
     points: torch.Tensor,
     *,
     sigma: float,
-    k: int = 256,
-    sampler: str = "iid",
+    k: int | None = None,
+    sampler: str | None = None,
     seed: int | None = None,
     generator: torch.Generator | None = None,
     degree: int = 1,
@@ -428,8 +433,8 @@ def polyfit_derivatives(
     points: torch.Tensor,
     *,
     sigma: float,
-    k: int = 256,
-    sampler: str = "iid",
+    k: int | None = None,
+    sampler: str | None = None,
     seed: int | None = None,
     generator: torch.Generator | None = None,
     degree: int = 2,
@@ -512,8 +517,8 @@ def polyfit_hessian(
     points: torch.Tensor,
     *,
     sigma: float,
-    k: int = 256,
-    sampler: str = "iid",
+    k: int | None = None,
+    sampler: str | None = None,
     seed: int | None = None,
     generator: torch.Generator | None = None,
     stencil: torch.Tensor | None = None,

@@ -31,7 +31,7 @@ from typing import NamedTuple
 import torch
 
 from hnf_cli.errors import HnfUsageError
-from hnf_cli.methods import check_fit_k
+from hnf_cli.methods import check_fit_k, fit_samples
 from hnf_cli.operators.curvature import mean_curvature
 from hnf_cli.operators.engine import check_points, run_chunked
 from hnf_cli.operators.polyfit import (
@@ -104,8 +104,8 @@ def polyfit_with_uncertainty(
     points: torch.Tensor,
     *,
     sigma: float | torch.Tensor,
-    k: int = 256,
-    sampler: str = "iid",
+    k: int | None = None,
+    sampler: str | None = None,
     seed: int | None = 0,
     degree: int = 1,
     chunk: int | None = None,
@@ -148,6 +148,7 @@ def polyfit_with_uncertainty(
     n_all, m = points.shape
     if degree not in (1, 2):
         raise HnfUsageError(f"degree must be 1 (linear) or 2 (quadratic), got {degree!r}")
+    sampler, k = fit_samples("linear" if degree == 1 else "quadratic", sampler, k)
     check_fit_k(k, degree, m)
     sig = _sigma_column(sigma, points)
     smp = make_sampler(sampler, int(k), m, seed=seed, device=points.device, first_index=first_index)

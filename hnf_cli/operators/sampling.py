@@ -30,6 +30,16 @@ Samplers
 ``shared``
     One stencil of ``k`` scrambled-Sobol normal offsets, generated once from the seed,
     shared by every query.  The least-squares operator is then one fixed matrix.
+``antithetic`` / ``sobol-antithetic``
+    ``k / 2`` offsets (iid, or a scrambled Sobol run of ``k / 2``) followed by their
+    negatives (``k`` even).  The design is exactly symmetric: in a linear fit the field's
+    even (curvature) part cannot leak into the gradient, and in a quadratic fit its odd
+    part cannot leak into the Hessian, which i.i.d. and Sobol samples only achieve on
+    average.
+``spherical``
+    One fixed antipodal design (``k / 2`` Fibonacci-lattice directions and their
+    negatives, radii at stratified quantiles of the chi distribution, rescaled to unit
+    variance) turned by an independent uniformly random rotation per query.
 """
 
 from __future__ import annotations
@@ -40,8 +50,10 @@ import torch
 
 from hnf_cli.errors import HnfUsageError
 
-SAMPLERS: tuple[str, ...] = ("iid", "sobol", "shared")
+SAMPLERS: tuple[str, ...] = ("iid", "sobol", "shared", "antithetic", "sobol-antithetic", "spherical")
 """Names accepted by :func:`make_sampler` (and every ``sampler=`` option)."""
+SYMMETRIC_SAMPLERS: tuple[str, ...] = ("antithetic", "sobol-antithetic", "spherical")
+"""Samplers whose ``k`` offsets are ``k / 2`` pairs ``(z, -z)`` (``k`` must be even)."""
 
 SAMPLES_PER_BLOCK: int = 2**18
 """Target number of samples (queries x k) in one seed block."""
@@ -115,6 +127,50 @@ def sobol_normal(n: int, m: int, *, seed: int) -> torch.Tensor:
     return torch.special.ndtri(u)
 
 
+def spherical_design(k: int, m: int) -> torch.Tensor:
+    """The ``(k, m)`` float64 antipodal design of the ``spherical`` sampler (``k`` even).
+
+    ``k / 2`` directions (a Fibonacci lattice on the circle or sphere; normalised Sobol
+    points in other dimensions), each with a radius at a stratified quantile of the chi
+    distribution with ``m`` degrees of freedom (in a golden-ratio order, so that radius and
+    direction are unrelated), then their negatives; radii rescaled so that the mean squared
+    coordinate is exactly 1.
+    """
+    import math
+
+    from scipy.stats import chi2
+
+    half = k // 2
+    i = torch.arange(half, dtype=torch.float64)
+    if m == 2:
+        angle = 2 * math.pi * (i + 0.5) / half / 2  # half circle: the negatives fill the rest
+        directions = torch.stack([torch.cos(angle), torch.sin(angle)], 1)
+    elif m == 3:
+        z = 1 - (2 * i + 1) / half  # Fibonacci lattice on the sphere
+        phi = i * math.pi * (3 - math.sqrt(5))
+        rho = torch.sqrt(1 - z * z)
+        directions = torch.stack([rho * torch.cos(phi), rho * torch.sin(phi), z], 1)
+    else:
+        directions = sobol_normal(half, m, seed=0)
+        directions = directions / directions.norm(dim=1, keepdim=True)
+    order = torch.argsort(torch.frac(i * (math.sqrt(5) - 1) / 2))
+    radii = torch.sqrt(torch.as_tensor(chi2.ppf(((order + 0.5) / half).numpy(), df=m), dtype=torch.float64))
+    radii = radii * math.sqrt(m / float((radii**2).mean()))
+    half_design = directions * radii.unsqueeze(1)
+    return torch.cat([half_design, -half_design], 0)
+
+
+def random_rotations(n: int, m: int, generator: torch.Generator, device: torch.device) -> torch.Tensor:
+    """``(n, m, m)`` float64 rotations, uniform (Haar) over SO(m): QR of Gaussian matrices with
+    the signs fixed, a reflection turned into a rotation."""
+    a = torch.randn((n, m, m), generator=generator, dtype=torch.float64, device=device)
+    q, r = torch.linalg.qr(a)
+    q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1)).unsqueeze(-2)
+    flip = torch.linalg.det(q) < 0
+    q[flip, :, 0] = -q[flip, :, 0]
+    return q
+
+
 def shared_stencil(k: int, m: int, *, seed: int) -> torch.Tensor:
     """The ``(k, m)`` float64 CPU stencil used by the ``shared`` sampler for ``seed``."""
     return sobol_normal(k, m, seed=mix_seed(seed, -1))
@@ -151,6 +207,8 @@ class OffsetSampler:
         self.name = check_sampler(name)
         if k < 1:
             raise HnfUsageError(f"the number of samples k must be >= 1, got {k}")
+        if self.name in SYMMETRIC_SAMPLERS and k % 2:
+            raise HnfUsageError(f"the {self.name} sampler draws pairs (z, -z): k must be even, got {k}")
         self.k, self.m, self.seed = int(k), int(m), int(seed)
         self.device = torch.device(device)
         self.block = block_queries(self.k)
@@ -173,13 +231,21 @@ class OffsetSampler:
         if self._cache is not None and self._cache[0] == b:
             return self._cache[1]
         s = mix_seed(self.seed, b)
-        shape = (self.block, self.k, self.m)
-        if self.name == "iid":
+        half = self.k // 2
+        if self.name in ("iid", "antithetic"):
             gen = torch.Generator(device=self.device).manual_seed(s)
-            z = torch.randn(shape, generator=gen, dtype=torch.float64, device=self.device)
-        else:  # sobol
-            z = sobol_normal(self.block * self.k, self.m, seed=s)
-            z = z.reshape(shape).to(self.device)
+            k = self.k if self.name == "iid" else half
+            z = torch.randn((self.block, k, self.m), generator=gen, dtype=torch.float64, device=self.device)
+        elif self.name in ("sobol", "sobol-antithetic"):
+            k = self.k if self.name == "sobol" else half
+            z = sobol_normal(self.block * k, self.m, seed=s).reshape(self.block, k, self.m).to(self.device)
+        else:  # spherical: the fixed design turned per query
+            gen = torch.Generator(device=self.device).manual_seed(s)
+            rotations = random_rotations(self.block, self.m, gen, self.device)
+            design = spherical_design(self.k, self.m).to(self.device)
+            z = torch.einsum("km,nlm->nkl", design, rotations)
+        if self.name in ("antithetic", "sobol-antithetic"):
+            z = torch.cat([z, -z], dim=1)
         self._cache = (b, z)
         return z
 

@@ -37,6 +37,7 @@ import torch
 
 from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint
+from hnf_cli.fields.compile_policy import PROBE_STEPS
 from hnf_cli.geometry.sdf_samples import mix_counts
 from hnf_cli.methods import check_length
 from hnf_cli.operators.sampling import SAMPLERS
@@ -268,7 +269,7 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
                   device: torch.device, progress: ProgressFn | None, status: StatusFn | None,
                   resume: dict[str, Any] | None = None,
                   save: Callable[[dict[str, Any]], None] | None = None, save_every: int = 0,
-                  evaluator: torch.nn.Module | None = None, compile_steps: bool = False,
+                  evaluator: torch.nn.Module | None = None, compile_steps: bool | str = False,
                   value_weights: torch.Tensor | None = None
                   ) -> tuple[MemberSummary, torch.nn.Module | None]:
     evaluator = frozen if evaluator is None else evaluator  # M's gradient-free evaluations
@@ -280,10 +281,12 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
     targets_seconds = time.perf_counter() - clock
     model = copy.deepcopy(frozen).requires_grad_(True).train()
     trained: torch.nn.Module = model  # what the loss calls: compiled (first-order backward) or the module
-    if compile_steps:
+    if compile_steps is True:
         from hnf_cli.fields.compiled import compile_field
 
-        trained = compile_field(model, training=True)
+        trained = compile_field(model, training=True, device=device)
+    step_times: list[float] = []
+    step_plan: Any = None
     if config.freeze_mlp:
         model.requires_grad_(False)
         for parameter in model.grid_parameters():
@@ -340,6 +343,17 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
                 torch._foreach_lerp_(average, [p.detach() for p in parameters], 1 - config.weight_average)
         t, v, g = float(total.detach()), float(v_term.detach()), float(g_term.detach())
         train_seconds += time.perf_counter() - tick
+        step_times.append(time.perf_counter() - tick)
+        if compile_steps == "auto" and step_plan is None and len(step_times) == PROBE_STEPS:
+            # the eager steps timed, the steps ahead known: compile the rest where that pays
+            from hnf_cli.fields.compile_policy import plan_training
+
+            ahead = config.steps - step + config.steps * (len(config.members) - index - 1)
+            step_plan = plan_training(model, min(step_times[1:]), ahead, device)
+            if step_plan.compile:
+                from hnf_cli.fields.compiled import compile_field
+
+                trained = compile_field(model, training=True, plans={"training": step_plan}, device=device)
         totals.append(t)
         value_terms.append(v)
         gradient_terms.append(g)
@@ -378,8 +392,20 @@ def _train_member(frozen: torch.nn.Module, index: int, value: float, pool: torch
         final_loss=_tail(totals), final_value_term=_tail(value_terms), final_gradient_term=_tail(gradient_terms),
         targets_seconds=targets_seconds, train_seconds=train_seconds, seconds=targets_seconds + train_seconds,
         seconds_per_step=train_seconds / max(len(totals), 1), curve=curve, value_terms=value_terms,
-        gradient_terms=gradient_terms, diverged=diverged, steps_done=len(totals))
+        gradient_terms=gradient_terms, diverged=diverged, steps_done=len(totals),
+        compile=_steps_compile_report(compile_steps, step_plan, trained))
     return summary, (None if diverged else model)
+
+
+def _steps_compile_report(compile_steps: bool | str, plan: Any, trained: torch.nn.Module) -> dict[str, Any]:
+    """How a member's steps ran: compiled or eager, why, the compilation's measured seconds."""
+    if compile_steps is not True and plan is None:
+        return {"compiled": False, "reason": "--no-compile" if compile_steps is False else "too few steps to time"}
+    entry = plan.report() if plan is not None else {"reason": "--compile"}
+    entry["compiled"] = trained is not None and hasattr(trained, "compile_seconds") and trained.fallback_reason is None
+    if hasattr(trained, "compile_seconds"):
+        entry["compile_seconds_measured"] = round(sum(trained.compile_seconds.values()), 2)
+    return entry
 
 
 def jittered_batch(points: torch.Tensor, values: torch.Tensor, gradients: torch.Tensor, std: float,
@@ -433,7 +459,8 @@ def _averaged_copy(model: torch.nn.Module, average: list[torch.Tensor]) -> torch
 def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: FinetuneConfig | None = None, *,
              reference: Any = None, pool: torch.Tensor | None = None, progress: ProgressFn | None = None,
              status: StatusFn | None = None, state_path: str | Path | None = None, save_every: int = 0,
-             settings: dict[str, Any] | None = None, compile_field: bool = False) -> FinetuneResult:
+             settings: dict[str, Any] | None = None, compile_field: bool = False,
+             compile_steps: bool | str | None = None, evaluator: torch.nn.Module | None = None) -> FinetuneResult:
     """Fine-tune an ensemble of copies of M and keep the best one.
 
     Parameters
@@ -465,6 +492,14 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         (:func:`~hnf_cli.fields.compiled.compile_field`), and run the members' steps compiled
         too (the gradient-matching loss takes the closed-form gradient, so its backward is a
         first-order one). Same results to float32 rounding.
+    compile_steps
+        Compile the members' steps: True, False, ``"auto"`` (time :data:`~hnf_cli.fields.
+        compile_policy.PROBE_STEPS` eager steps, then compile the rest where that pays:
+        :func:`~hnf_cli.fields.compile_policy.plan_training`); None follows ``compile_field``.
+    evaluator
+        What evaluates M for the pool, the targets and the judge, e.g. M wrapped with the
+        graphs that pay (:func:`~hnf_cli.jobs.common.maybe_compiled`); default M itself,
+        compiled when ``compile_field``.
 
     Returns
     -------
@@ -487,11 +522,12 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         raise HnfUsageError(f"freeze_mlp needs a field with grid_parameters(), got {type(field_m).__name__}")
     device = next(field_m.parameters()).device
     frozen = copy.deepcopy(field_m).eval().requires_grad_(False)
-    evaluator: torch.nn.Module = frozen
-    if compile_field:
-        from hnf_cli.fields.compiled import compile_field as wrap
+    if evaluator is None:
+        evaluator = frozen
+        if compile_field:
+            from hnf_cli.fields.compiled import compile_field as wrap
 
-        evaluator = wrap(frozen)
+            evaluator = wrap(frozen, device=device)
     value_weights = None
     if pool is None:
         if status is not None:
@@ -542,7 +578,8 @@ def finetune(checkpoint_or_field_m: Checkpoint | torch.nn.Module, config: Finetu
         summary, model = _train_member(frozen, index, value, pool, selection, curve_start, config, device,
                                        progress, status, resume=resume,
                                        save=saver if state_path is not None else None, save_every=save_every,
-                                       evaluator=evaluator, compile_steps=compile_field,
+                                       evaluator=evaluator,
+                                       compile_steps=bool(compile_field) if compile_steps is None else compile_steps,
                                        value_weights=value_weights)
         members.append(summary)
         if model is not None and (best_index < 0 or summary.error < members[best_index].error):

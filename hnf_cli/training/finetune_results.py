@@ -41,6 +41,8 @@ class MemberSummary:
     gradient_terms: list[float] = field(default_factory=list)
     diverged: bool = False
     steps_done: int = 0
+    compile: dict[str, Any] = field(default_factory=dict)
+    """Whether the steps were compiled, why, and the compilation's seconds (automatic ``--compile``)."""
 
     def to_dict(self, history: bool = False) -> dict[str, Any]:
         data = asdict(self)
