@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import statistics
 import sys
 import time
@@ -53,7 +52,7 @@ from hnf_cli.operators import curvature, gaussian_autodiff_gradient
 from hnf_cli.operators.polyfit import polyfit_gradient
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import write_report  # noqa: E402
+from common import environment, write_report  # noqa: E402
 
 SIGMA = 1e-2
 REFERENCE = ("iid", 256)
@@ -281,9 +280,7 @@ def main(argv: list[str] | None = None) -> None:
     result = {"meta": {"fields": str(args.fields), "meshes": str(args.meshes), "shapes": [c.name for c in cases],
                        "points": args.points, "points_seed": args.points_seed, "seeds": list(range(args.seeds)),
                        "ks": args.ks, "samplers": args.samplers, "targets": args.targets, "sigma": SIGMA,
-                       "quick": bool(args.quick), "plot": str(png), "torch": torch.__version__,
-                       "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
-                       "date": time.strftime("%Y-%m-%d %H:%M")},
+                       "quick": bool(args.quick), "plot": str(png), **environment()},
               "rows": rows, "analysis": analyse(rows)}
     result["meta"]["total_seconds"] = time.perf_counter() - t0
     plot(result, png)

@@ -23,7 +23,6 @@ points, 1 seed, k up to 64 plus 256 (a smoke run, not a measurement).
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import sys
 import time
@@ -39,7 +38,7 @@ from hnf_cli.fields.checkpoint import load_checkpoint
 from hnf_cli.operators.polyfit import polyfit_gradient
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import write_report  # noqa: E402
+from common import environment, write_report  # noqa: E402
 
 SIGMA = 1e-2
 SAMPLERS = ("iid", "sobol", "shared")
@@ -167,9 +166,7 @@ def main(argv: list[str] | None = None) -> None:
     png = args.out.with_suffix(".png")
     result = {"meta": {"checkpoint": str(args.checkpoint), "checkpoint_sha256": ckpt.sha256, "mesh": str(args.mesh),
                        "points": int(len(truth.points)), "seeds": seeds, "ks": ks, "sigma": SIGMA, "degree": 1,
-                       "quick": bool(args.quick), "plot": str(png), "torch": torch.__version__,
-                       "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
-                       "date": time.strftime("%Y-%m-%d %H:%M")},
+                       "quick": bool(args.quick), "plot": str(png), **environment()},
               "rows": rows, "analysis": analyse(rows)}
     result["meta"]["total_seconds"] = time.perf_counter() - t0
     plot(result, png)

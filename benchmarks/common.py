@@ -10,6 +10,17 @@ THREADS_HELP = ("torch intra-op threads (default: torch's). On a CPU shared with
                 "steadier timings: 2 threads competing for 2 busy cores lose 3-6x to descheduling")
 
 
+def environment() -> dict[str, Any]:
+    """Where a benchmark ran: torch version, its threads, the CPU, the date (for a result's meta)."""
+    import platform
+    import time
+
+    import torch
+
+    return {"torch": torch.__version__, "threads": torch.get_num_threads(),
+            "machine": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d %H:%M")}
+
+
 def write_report(out: Path, result: dict[str, Any], text: str, **json_options: Any) -> None:
     """Write ``<out>.json`` (``result``) and ``<out>.md`` (``text``), then print the Markdown."""
     out.parent.mkdir(parents=True, exist_ok=True)
