@@ -149,3 +149,15 @@ def test_mesh_and_sweep_sigma_take_the_reference(tiny, tmp_path, capsys):
                                  "--json"], capsys)
     assert code == 0, err
     assert json.loads(stdout)["sigma_criterion"]["rule"] == "reference"
+
+
+def test_a_reference_whose_normals_do_not_match_its_points_is_refused(tiny, tmp_path, capsys):
+    import h5py
+
+    with h5py.File(tmp_path / "bad.h5", "w") as f:
+        f["points"] = np.random.default_rng(0).random((100, 3))
+        f["normals"] = np.zeros((5, 3))
+    code, _, err = run_cli(["normals", tiny.checkpoint, "--n", "8", "--sigma", "auto", "--reference",
+                            tmp_path / "bad.h5", "-o", tmp_path / "n.h5"], capsys)
+    assert_one_line_error(code, err, 1, "normals are not 100 finite 3-vectors")
+    assert not (tmp_path / "n.h5").exists()

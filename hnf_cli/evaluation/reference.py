@@ -139,7 +139,11 @@ def _cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
         points = read_points(path)
         with h5py.File(path) as f:
-            normals = np.asarray(f["normals"][:], dtype=np.float64) if "normals" in f else None
+            normals = None
+            if "normals" in f:
+                if f["normals"].shape != (len(points), 3):  # checked before reading: a huge dataset stays on disk
+                    raise HnfError(f"--reference {path}: its normals are not {len(points)} finite 3-vectors")
+                normals = np.asarray(f["normals"][:], dtype=np.float64)
         return points, _checked_normals(normals, len(points), path)
     if suffix in (".xyz", ".csv", ".txt"):
         from hnf_cli.io.points import parse_points_text
