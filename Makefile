@@ -34,10 +34,13 @@ setup:
 demo:
 	HNF=$(BIN)/hnf PYTHON=$(BIN)/python bash examples/quickstart.sh $(RUNS)/quickstart
 
-## test: the whole test suite (what CI runs); one thread per process: the tests' fields are
-## tiny, and two threads on a busy 2-core machine oversubscribe it (measured 5x slower)
+## test: the whole test suite (what CI runs), spread over one pytest-xdist worker per core (at
+## most 4) with one thread each: the tests' fields are tiny, two threads per process on a busy
+## 2-core machine oversubscribe it (measured 5x slower), and two workers on 2 cores took the
+## suite from 983 s (one process, CI) to 552 s. TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= auto
 test:
-	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(BIN)/python -m pytest -q
+	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile
 
 ## lint: ruff over the code, tests, benchmarks and examples (what CI runs)
 lint:

@@ -20,6 +20,14 @@ def small_config(arch: str, dim: int = 3) -> FieldConfig:
     return FieldConfig.preset("triplane", dim=dim, features=8, max_res=32, hidden=32)
 
 
+def compile_test_config(dim: int = 3) -> FieldConfig:
+    """A hash-grid field for the tests that run ``torch.compile``: two levels (the coarse one
+    dense, the fine one hashed) give the same graphs in kind at about half the compilation
+    time of :func:`small_config`'s six (measured cold, 2-core CPU: 27.5 s against 46.0 s for
+    the gradient graph), which the suite pays on every fresh CI machine."""
+    return FieldConfig.preset("ngp", dim=dim, levels=2, log2_table_size=10, min_res=4, max_res=64, hidden=32)
+
+
 @pytest.fixture
 def shared_meshes() -> Path:
     if not SHARED_MESHES.is_dir():

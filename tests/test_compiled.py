@@ -12,12 +12,12 @@ from hnf_cli.fields.checkpoint import Checkpoint, save_checkpoint
 from hnf_cli.fields.compiled import CompiledField, compile_field
 from hnf_cli.fields.field import HybridField
 from hnf_cli.operators import autodiff_gradient, polyfit_gradient
-from tests.conftest import run_cli, small_config
+from tests.conftest import compile_test_config, run_cli, small_config
 
 
 def _field(arch: str = "ngp") -> HybridField:
     torch.manual_seed(0)
-    field = HybridField(small_config(arch))
+    field = HybridField(compile_test_config() if arch == "ngp" else small_config(arch))
     with torch.no_grad():
         for p in field.encoding.parameters():
             p.uniform_(-0.1, 0.1)
@@ -107,7 +107,7 @@ def test_compiled_training_follows_the_eager_run():
     fields = []
     for compiled in (False, True):
         torch.manual_seed(0)
-        field = HybridField(small_config("ngp"))
+        field = HybridField(compile_test_config())
         summary = train_sdf(field, pool, config, compile_steps=compiled)
         fields.append((field, summary))
     (eager, s_eager), (comp, s_comp) = fields

@@ -22,13 +22,13 @@ from hnf_cli.fields.compile_policy import (
 )
 from hnf_cli.fields.field import HybridField
 from hnf_cli.jobs.common import compile_report, is_compiled, maybe_compiled, operator_work
-from tests.conftest import small_config
+from tests.conftest import compile_test_config, small_config
 
 
 @pytest.fixture
 def field() -> HybridField:
     torch.manual_seed(0)
-    return HybridField(small_config("ngp")).eval().requires_grad_(False)
+    return HybridField(compile_test_config()).eval().requires_grad_(False)
 
 
 @pytest.fixture(autouse=True)
@@ -135,4 +135,7 @@ def test_varying_batch_sizes_compile_each_graph_once(field, monkeypatch):
     assert wrapped.fallback_reason is None
     assert set(wrapped.compile_seconds) == {"forward", "gradient"}
     report = compile_report(wrapped)
-    assert report["forward"]["compiled"] and report["forward"]["compile_seconds_measured"] > 0
+    # a graph another test compiled in this process comes from torch's in-memory caches in
+    # milliseconds, which the report rounds to 0.0: check the unrounded seconds
+    assert report["forward"]["compiled"] and "compile_seconds_measured" in report["forward"]
+    assert wrapped.compile_seconds["forward"] > 0

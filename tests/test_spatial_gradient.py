@@ -20,6 +20,8 @@ CONFIGS = {
     "dense-2d": FieldConfig(arch="dense", dim=2, levels=3, min_res=4, max_res=16),
     "triplane-3d": FieldConfig(arch="triplane", features=8, max_res=17, hidden=32),
     "triplane-2d": FieldConfig(arch="triplane", dim=2, features=8, max_res=17, hidden=32),
+    # the compiled tests' field (fewer levels: half the compilation, the same kinds of level)
+    "ngp-compile": FieldConfig(levels=2, log2_table_size=10, min_res=4, max_res=64),
     "ngp-vector": FieldConfig(levels=4, log2_table_size=8, min_res=4, max_res=32, out_dim=3, layers=3, hidden=16),
 }
 
@@ -94,7 +96,7 @@ def test_the_gradient_is_differentiable_in_the_weights():
 
 @pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")
 def test_compiled_autodiff_operators_use_the_closed_form_with_the_same_results():
-    field = _field(CONFIGS["ngp-3d"])
+    field = _field(CONFIGS["ngp-compile"])
     compiled = compile_field(field)
     x = torch.rand(700, 3) * 1.8 - 0.9
     fast = compiled.no_grad_value_and_gradient(x)
@@ -170,7 +172,7 @@ def test_compiled_training_losses_equal_eager():
     # same weights (first-order backward through the compiled graph)
     from hnf_cli.training.losses import gradient_matching_loss
 
-    field = _field(CONFIGS["ngp-3d"]).requires_grad_(True)
+    field = _field(CONFIGS["ngp-compile"]).requires_grad_(True)
     compiled = compile_field(field, training=True)
     x = torch.rand(300, 3) * 2 - 1
     targets = torch.nn.functional.normalize(x, dim=-1)
