@@ -139,15 +139,17 @@ def test_compiled_graphs_are_cached_under_the_hnf_cache(tmp_path, monkeypatch):
 
 def test_automatic_compile_needs_a_working_compiler(monkeypatch):
     from hnf_cli.fields import compiled
-    from hnf_cli.jobs.common import COMPILE_BREAK_EVEN, compile_wanted
+    from hnf_cli.fields.compile_policy import plan_graphs
+    from hnf_cli.jobs.common import is_compiled, maybe_compiled
 
     compiled.compiler_available.cache_clear()
     monkeypatch.setenv("CXX", "/nonexistent/c++")
+    field = _field("dense")
     try:
         assert compiled.compiler_available() is False
-        assert compile_wanted(None, 10 * COMPILE_BREAK_EVEN) is False  # auto: no compiler, no compile
-        assert compile_wanted(True, 1) is True  # --compile forces (and falls back with a warning)
-        assert compile_wanted(None, 1) is False
+        assert not plan_graphs(field, {"forward": 10**12}, "cpu")["forward"].compile  # auto: no compiler
+        assert not is_compiled(maybe_compiled(field, None, {"forward": 10**12}))
+        assert is_compiled(maybe_compiled(field, True, {"forward": 1}))  # --compile forces (then falls back)
     finally:
         compiled.compiler_available.cache_clear()
     monkeypatch.setenv("CXX", "false")  # found, but builds nothing

@@ -38,9 +38,26 @@ def fresh_cache(tmp_path, monkeypatch):
     monkeypatch.setattr(compiled, "compiler_available", lambda: True)
 
 
+SECONDS_PER_EVALUATION = 3e-6
+"""The probe's result in the tests that weigh work against it: pinned, since the probe timed
+twice on a loaded machine (another xdist worker beside it) can differ by more than a test's margin."""
+
+
+@pytest.fixture
+def pinned_probe(monkeypatch):
+    monkeypatch.setattr(compile_policy, "eager_seconds_per_evaluation", lambda *args: SECONDS_PER_EVALUATION)
+
+
 def _evaluations_for(field, graph: str, seconds: float) -> int:
-    """Evaluations of ``graph`` that take about ``seconds`` eager in an operator on this machine."""
-    return int(seconds / (eager_seconds_per_evaluation(field, graph, "cpu") * OPERATOR_COST[graph]))
+    """Evaluations of ``graph`` that take about ``seconds`` eager in an operator (pinned probe)."""
+    return int(seconds / (SECONDS_PER_EVALUATION * OPERATOR_COST[graph]))
+
+
+def test_the_probe_times_the_field_itself(field):
+    small = eager_seconds_per_evaluation(field, "forward", "cpu")
+    large = eager_seconds_per_evaluation(HybridField(small_config("ngp")).eval().requires_grad_(False), "gradient",
+                                         "cpu")
+    assert 0 < small < 1e-3 and 0 < large < 1e-3
 
 
 def _break_even(graph: str, cache_seconds: float) -> float:
@@ -48,7 +65,7 @@ def _break_even(graph: str, cache_seconds: float) -> float:
     return MARGIN * cache_seconds / (1 - 1 / COMPILED_SPEEDUP[graph])
 
 
-def test_small_work_stays_eager_and_huge_work_compiles(field):
+def test_small_work_stays_eager_and_huge_work_compiles(field, pinned_probe):
     small = _evaluations_for(field, "forward", 0.1 * _break_even("forward", COLD_COMPILE_SECONDS["forward"]))
     huge = _evaluations_for(field, "forward", 10 * _break_even("forward", COLD_COMPILE_SECONDS["forward"]))
     plans = plan_graphs(field, {"forward": small, "gradient": 0}, "cpu")
@@ -57,7 +74,18 @@ def test_small_work_stays_eager_and_huge_work_compiles(field):
     assert plan_graphs(field, {"forward": huge}, "cpu")["forward"].compile
 
 
-def test_a_graph_compiled_here_before_is_weighed_at_its_warm_cost(field):
+def test_work_smaller_than_its_timing_is_not_timed(field, monkeypatch):
+    def no_probe(*args):
+        raise AssertionError("probed")
+    monkeypatch.setattr(compile_policy, "eager_seconds_per_evaluation", no_probe)
+    monkeypatch.setattr(compiled, "compiler_available", no_probe)
+    plan = plan_graphs(field, {"forward": 3 * compile_policy.PROBE_POINTS}, "cpu")["forward"]
+    assert not plan.compile and plan.reason == "less work than timing it: eager"
+    with pytest.raises(AssertionError, match="probed"):
+        plan_graphs(field, {"forward": 3 * compile_policy.PROBE_POINTS + 1}, "cpu")
+
+
+def test_a_graph_compiled_here_before_is_weighed_at_its_warm_cost(field, pinned_probe):
     # between the warm and the cold break-even: eager on a fresh machine, compiled once cached
     between = (_break_even("forward", WARM_COMPILE_SECONDS["forward"]) *
                _break_even("forward", COLD_COMPILE_SECONDS["forward"])) ** 0.5
@@ -68,7 +96,7 @@ def test_a_graph_compiled_here_before_is_weighed_at_its_warm_cost(field):
     assert (cold.cache, cold.compile, cold.compile_seconds) == ("cold", False, COLD_COMPILE_SECONDS["forward"])
     assert (warm.cache, warm.compile, warm.compile_seconds) == ("warm", True, WARM_COMPILE_SECONDS["forward"])
     # the registry is keyed by graph: the gradient graph of the same field is still cold
-    assert plan_graphs(field, {"gradient": 10}, "cpu")["gradient"].cache == "cold"
+    assert plan_graphs(field, {"gradient": 10**6}, "cpu")["gradient"].cache == "cold"
 
 
 def test_graph_keys_tell_fields_graphs_and_devices_apart(field):
@@ -97,7 +125,7 @@ def test_maybe_compiled_follows_the_flags_and_the_plans(field):
     assert maybe_compiled(field, False, {"forward": 10**12}) is field
     forced = maybe_compiled(field, True, {"forward": 10})
     assert forced.graphs == {"forward", "gradient"} and compile_report(forced)["forward"]["reason"] == "--compile"
-    auto = maybe_compiled(field, None, {"forward": 10, "gradient": 10})
+    auto = maybe_compiled(field, None, {"forward": 10**6, "gradient": 10**6})
     assert auto.graphs == set() and not is_compiled(auto)
     report = compile_report(auto)
     assert set(report) == {"forward", "gradient"} and not report["forward"]["compiled"]

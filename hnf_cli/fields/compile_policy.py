@@ -8,6 +8,7 @@ when the time it saves, ``evaluations x eager seconds per evaluation x (1 - 1 / 
 
 - the eager cost per evaluation is measured on the field itself (three timed batches of
   :data:`PROBE_POINTS`, a few tenths of a second), so a larger field or fewer threads weigh in;
+  a job of no more evaluations than the probe itself stays eager without it;
 - the compilation ahead is :data:`COLD_COMPILE_SECONDS` for a graph this machine has not
   compiled yet and :data:`WARM_COMPILE_SECONDS` once it has: hnf records the graphs it
   compiled (field class, config, device, torch and hnf versions) in a registry beside
@@ -151,6 +152,11 @@ def plan_graphs(field: Any, work: dict[str, int], device: Any) -> dict[str, Grap
     for graph, evaluations in work.items():
         if evaluations <= 0:
             plans[graph] = GraphPlan(graph, 0, False, "not used by this job")
+            continue
+        if evaluations <= 3 * PROBE_POINTS:
+            # the job is no more work than timing it would be, and any compilation costs far more
+            # (WARM_COMPILE_SECONDS): eager, without the probe or the compiler check
+            plans[graph] = GraphPlan(graph, evaluations, False, "less work than timing it: eager")
             continue
         if not compiler_available():
             plans[graph] = GraphPlan(graph, evaluations, False, "no working C++ compiler")

@@ -144,30 +144,6 @@ def resolve_device(name: str) -> Any:
     raise HnfUsageError(f"--device {name!r} is not a valid device; use cpu, cuda or cuda:N")
 
 
-COMPILE_BREAK_EVEN = 10**7
-"""Field evaluations above which ``--compile`` pays for its one-off compilation (10-50 s cold,
-a few seconds from inductor's disk cache; measured in docs/commands.md)."""
-
-
-def compile_wanted(compile_field: bool | None, evaluations: int, field: Any = None, device: Any = "cpu",
-                   graph: str = "forward") -> bool:
-    """``--compile`` / ``--no-compile`` as given, else (None, the default) whether compiling
-    ``graph`` for about ``evaluations`` field evaluations pays for itself on ``field``
-    (:func:`~hnf_cli.fields.compile_policy.plan_graphs`); without a field, whether the job is
-    above :data:`COMPILE_BREAK_EVEN` and a working C++ compiler is found."""
-    if compile_field is not None:
-        return bool(compile_field)
-    if field is not None:
-        from hnf_cli.fields.compile_policy import plan_graphs
-
-        return plan_graphs(field, {graph: evaluations}, device)[graph].compile
-    if evaluations <= COMPILE_BREAK_EVEN:
-        return False
-    from hnf_cli.fields.compiled import compiler_available
-
-    return compiler_available()
-
-
 def evaluations_per_point(method: str, *, k: int, samples: int = 1, dim: int = 3,
                           curvature: bool = False) -> int:
     """Field evaluations per query point of an operator, for the automatic ``--compile``
