@@ -151,7 +151,7 @@ def plot_table1_angles(reports: list[dict[str, Any]], names: list[str], arch: st
     except ImportError:
         return None
     methods = (("ad", "tab:red"), ("fd", "tab:orange"), ("polyfit", "tab:blue"))
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.0 * len(names) + 2), 3.8), dpi=120)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.0 * len(names) + 2), 4.4), dpi=120)
     width = 0.27
     for i, (method, colour) in enumerate(methods):
         values = [_t1_row(r, method)[1] for r in reports]
@@ -166,7 +166,8 @@ def plot_table1_angles(reports: list[dict[str, Any]], names: list[str], arch: st
                  "(dashed)", fontsize=9)
     ax.set_yscale("log")
     ax.grid(axis="y", which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    # below the axes: inside, it covered the tallest bars
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
     fig.tight_layout()
     with atomic_output(path, force=True) as tmp:
         fig.savefig(tmp, format="png")
