@@ -18,6 +18,7 @@ import json
 import sys
 from pathlib import Path
 
+from hnf_cli.errors import HnfError
 from hnf_cli.evaluation.paper_tables import plot_table1_angles, table1_side_by_side, table2_side_by_side
 from hnf_cli.evaluation.tables import load_table2_reports, plot_table2_curves, table1_document, table2_document
 from hnf_cli.io.atomic import atomic_output
@@ -87,4 +88,8 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))
+    try:
+        raise SystemExit(main(sys.argv[1:]))
+    except (HnfError, OSError, json.JSONDecodeError) as exc:  # a missing folder or report: one line
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None
