@@ -36,8 +36,8 @@ demo:
 
 ## test: the whole test suite (what CI runs), spread over one pytest-xdist worker per core (at
 ## most 4) with one thread each: the tests' fields are tiny, two threads per process on a busy
-## 2-core machine oversubscribe it (measured 5x slower), and two workers on 2 cores took the
-## suite from 983 s (one process, CI) to 552 s. TEST_WORKERS=0 runs it in one process.
+## 2-core machine oversubscribe it (measured 5x slower). Two workers on 2 cores, empty cache:
+## 485 s here (one process took 983 s in CI). TEST_WORKERS=0 runs it in one process.
 TEST_WORKERS ?= auto
 test:
 	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile
