@@ -4,6 +4,7 @@ compared with the independent float64 reference."""
 
 from __future__ import annotations
 
+import copy
 import zlib
 
 import msgpack
@@ -36,7 +37,9 @@ def synthetic_snapshot(rng, params_type="__half", mode="Sdf", encoding=ENCODING,
     flat64 = flat.astype(np.float64)
     n_net = 3 * 256
     mats = [flat64[:256].reshape(16, 16)[:, :8], flat64[256:512].reshape(16, 16), flat64[512:768].reshape(16, 16)[:1]]
-    obj = {"encoding": encoding, "network": network, "loss": {"otype": "RelativeL2"},
+    # copies: callers edit the returned object, which must not change ENCODING / NETWORK for the
+    # tests that run after them in the same process (xdist orders files differently)
+    obj = {"encoding": copy.deepcopy(encoding), "network": copy.deepcopy(network), "loss": {"otype": "RelativeL2"},
            "snapshot": {"version": 1, "mode": mode, "params_type": params_type, "n_params": int(flat.size),
                         "params_binary": flat.tobytes(), "aabb": {"min": [0, 0, 0], "max": [1, 1, 1]}}}
     return obj, flat64[n_net:n_net + enc.size], mats
