@@ -108,3 +108,14 @@ def test_side_by_side_tables_put_the_papers_rows_beside_hnfs(tmp_path):
     written = (tmp_path / "t.md").read_text()
     assert "## Beside the paper: Table 1, Instant NGP" in written and "light run; 100 evaluation points" in written
     assert (tmp_path / "t-angles.png").stat().st_size > 1000
+
+
+def test_tables_script_names_a_missing_folder_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, str(SCRIPT), "table1", str(tmp_path / "absent" / "t.md"),
+                           str(tmp_path / "r.eval.json")], capture_output=True, text=True, timeout=120)
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert done.returncode == 1 and len(lines) == 1 and lines[0].startswith("error:"), done.stderr
+    assert "Traceback" not in done.stderr
