@@ -38,13 +38,45 @@ from hnf_cli.io.atomic import atomic_output
 from hnf_cli.io.limits import check_allocation, check_torch_archive, memory_budget_bytes
 
 FORMAT_NAME = "hnf-field"
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 """Newest checkpoint format read and written: version 2 added the tcnn layout (config keys of
 :data:`~hnf_cli.fields.config.TCNN_KEYS`), version 3 nerfstudio / sdfstudio SDF networks
-(``config["layout"] == "nerfstudio"``, :class:`~hnf_cli.fields.nerfstudio_sdf.NerfstudioSdfConfig`).
+(``config["layout"] == "nerfstudio"``, :class:`~hnf_cli.fields.nerfstudio_sdf.NerfstudioSdfConfig`),
+version 4 the Neuralangelo, instant-nsr-pl and NeuS SDF networks (layouts ``neuralangelo``,
+``instant-nsr-pl``, ``neus``).
 Each file is written with the oldest version that holds its layout (native 1, tcnn 2), so
 older hnf versions keep reading them."""
-LAYOUT_VERSIONS = {"native": 1, "tcnn": 2, "nerfstudio": 3}
+LAYOUT_VERSIONS = {"native": 1, "tcnn": 2, "nerfstudio": 3, "neuralangelo": 4, "instant-nsr-pl": 4, "neus": 4}
+
+FOREIGN_LAYOUTS: dict[str, str] = {"nerfstudio": "hnf_cli.fields.nerfstudio_sdf",
+                                   "neuralangelo": "hnf_cli.fields.neuralangelo_sdf",
+                                   "instant-nsr-pl": "hnf_cli.fields.instant_nsr_sdf",
+                                   "neus": "hnf_cli.fields.neus_sdf"}
+"""Layouts of networks rebuilt from other frameworks (``config["layout"]``) -> the module that
+defines them. Each such module has ``LAYOUT``: a :class:`ForeignLayout`. A new layout adds its
+module here and its checkpoint version to :data:`LAYOUT_VERSIONS` (and raises FORMAT_VERSION)."""
+
+
+@dataclass(frozen=True)
+class ForeignLayout:
+    """How a checkpoint holds a network of another framework's architecture."""
+
+    config_class: Any
+    """Typed settings dataclass with ``from_dict(dict)`` (validated) and ``to_dict()``."""
+    module_class: Any
+    """``module_class(settings)``: the nn.Module (its ``config`` attribute is the settings)."""
+    parameter_shapes: Any
+    """``settings -> {name: torch.Size}`` of every weight, from the settings alone."""
+    describe: Any
+    """``settings -> str``: one line for ``hnf info`` and reports."""
+
+
+def foreign_layout(name: str) -> ForeignLayout | None:
+    """The :class:`ForeignLayout` of ``config["layout"] == name``, or None (a hybrid field)."""
+    import importlib
+
+    module = FOREIGN_LAYOUTS.get(name) if isinstance(name, str) else None
+    return importlib.import_module(module).LAYOUT if module else None
 
 
 @dataclass
@@ -191,20 +223,19 @@ def _field_kind(config: Any) -> tuple[Any, int, Any, Any]:
     """(config, bytes of its weights, its weight shapes (a function of the config), module
     class) of a checkpoint's config dict: a hybrid field, or a nerfstudio SDF network (layout
     ``nerfstudio``). The bytes come from the config alone, before anything is built."""
-    if isinstance(config, dict) and config.get("layout") == "nerfstudio":
-        from hnf_cli.fields.nerfstudio_sdf import NerfstudioSdf, NerfstudioSdfConfig, nerfstudio_parameter_shapes
-
-        settings = NerfstudioSdfConfig.from_dict(config)
-        shapes = nerfstudio_parameter_shapes(settings)
-        return settings, 4 * sum(s.numel() for s in shapes.values()), nerfstudio_parameter_shapes, NerfstudioSdf
+    foreign = foreign_layout(config.get("layout")) if isinstance(config, dict) else None
+    if foreign is not None:
+        settings = foreign.config_class.from_dict(config)
+        shapes = foreign.parameter_shapes(settings)
+        return settings, 4 * sum(s.numel() for s in shapes.values()), foreign.parameter_shapes, foreign.module_class
     settings = FieldConfig.from_dict(config)
     return settings, field_memory_bytes(settings), parameter_shapes, HybridField
 
 
 def _describe(config: Any) -> str:
-    if config.layout == "nerfstudio":
-        return (f"nerfstudio SDF ({config.grid_type} grid {config.num_levels} levels x {config.features_per_level}, "
-                f"MLP {config.num_layers} x {config.hidden_dim})")
+    foreign = foreign_layout(config.layout)
+    if foreign is not None:
+        return foreign.describe(config)
     if config.arch == "triplane":
         return f"triplane {config.max_res}^2 x {config.features}"
     size = f", 2^{config.log2_table_size} rows" if config.arch == "ngp" else ""

@@ -246,3 +246,20 @@ class NerfstudioSdf(nn.Module):
                 return out @ weight[0] + bias[0]  # the SDF channel only
             out = nn.functional.softplus(out @ weight.T + bias, beta=self.config.softplus_beta)
         raise AssertionError("unreachable")
+
+
+def _describe(config: NerfstudioSdfConfig) -> str:
+    return (f"nerfstudio SDF ({config.grid_type} grid {config.num_levels} levels x {config.features_per_level}, "
+            f"MLP {config.num_layers} x {config.hidden_dim})")
+
+
+def _layout() -> Any:
+    from hnf_cli.fields.checkpoint import ForeignLayout
+
+    return ForeignLayout(NerfstudioSdfConfig, NerfstudioSdf, nerfstudio_parameter_shapes, _describe)
+
+
+def __getattr__(name: str) -> Any:  # LAYOUT built lazily: checkpoint.py imports this module on demand
+    if name == "LAYOUT":
+        return _layout()
+    raise AttributeError(name)

@@ -92,10 +92,11 @@ def instant_ngp_frame(vertices: np.ndarray) -> tuple[list[float], float]:
 def detect_format(path: Path) -> str:
     """The format of ``path`` from its content: one of :data:`FORMATS` (``python`` excluded)."""
     from hnf_cli.interop.instant_ngp import snapshot_kind
-    from hnf_cli.interop.nerfstudio import is_run
+    from hnf_cli.interop.runs import find_layout
 
-    if is_run(path):
-        return "nerfstudio"
+    layout = find_layout(path)
+    if layout is not None:
+        return layout.format
     with open(path, "rb") as handle:
         head = handle.read(4)
     if snapshot_kind(head) is not None:
@@ -142,13 +143,17 @@ def load_source(path: str | Path | None, device: str | torch.device = "cpu", *,
     if path is None:
         raise HnfUsageError("no field given: pass a checkpoint or field file, or --field MODULE:FUNCTION")
     path = Path(path)
-    from hnf_cli.interop.nerfstudio import is_run
+    from hnf_cli.interop.runs import find_layout, layout_of, unrecognised_folder
 
-    if not is_run(path) and (not path.exists() or path.is_dir() or path.stat().st_size == 0):
+    layout = find_layout(path)
+    if layout is None and path.is_dir():
+        raise unrecognised_folder(path)
+    if layout is None and (not path.exists() or path.stat().st_size == 0):
         return load_checkpoint(path, device, max_memory_mb=max_memory_mb)  # its messages say what is wrong
-    fmt = detect_format(path)
-    if options.step is not None and fmt != "nerfstudio":
-        raise HnfUsageError(f"--step picks the checkpoint of a nerfstudio / sdfstudio run; {path} is not one")
+    fmt = layout.format if layout is not None else detect_format(path)
+    if options.step is not None and layout_of(fmt) is None:
+        raise HnfUsageError(f"--step picks the checkpoint of a training run (nerfstudio, sdfstudio, ...); {path} "
+                            "is not one")
     if fmt == "torch.save":
         try:
             data = _torch_dict(path, max_memory_mb)
@@ -197,15 +202,14 @@ def load_field(path: str | Path, device: str | torch.device = "cpu", **source: A
 
 
 def _read(fmt: str, path: Path, data: Any, options: SourceOptions, max_memory_mb: float | None) -> Checkpoint:
-    from hnf_cli.interop import exported, instant_ngp, nerfstudio, torch_state
+    from hnf_cli.interop import exported, instant_ngp, runs, torch_state
 
     if options.config is not None and fmt not in ("tcnn-state", "hnf-derivatives"):
         raise HnfUsageError(f"--config applies to tiny-cuda-nn module states; {path} is {fmt} and carries its "
                             "own architecture")
-    if fmt == "nerfstudio":
-        scene_frame = options.frame is not None or options.frame_from_mesh is not None
-        return nerfstudio.read_nerfstudio_run(path, step=options.step, scene_frame=scene_frame,
-                                              max_memory_mb=max_memory_mb)
+    layout = runs.layout_of(fmt)
+    if layout is not None:
+        return layout.read(path, options, max_memory_mb)
     if fmt == "instant-ngp":
         return instant_ngp.read_instant_ngp(path, max_memory_mb)
     if fmt in ("torch.export", "torchscript"):
@@ -242,6 +246,8 @@ def to_signed_cube(ckpt: Checkpoint) -> Checkpoint:
 def _finish(ckpt: Checkpoint, path: Path | None, fmt: str, options: SourceOptions,
             device: str | torch.device) -> Checkpoint:
     """Apply the frame options, record where the field came from, move it to ``device``."""
+    from hnf_cli.interop import runs
+
     if options.frame is not None and options.frame_from_mesh is not None:
         raise HnfUsageError("give --frame or --frame-from-mesh, not both")
     if options.frame is not None:
@@ -253,7 +259,7 @@ def _finish(ckpt: Checkpoint, path: Path | None, fmt: str, options: SourceOption
     if len(ckpt.center) != ckpt.config.dim:
         raise HnfUsageError(f"the frame has {len(ckpt.center)} offsets but the field is {ckpt.config.dim}D")
     ckpt = to_signed_cube(ckpt)
-    hashed = ckpt.source.get("checkpoint", path) if fmt == "nerfstudio" else path  # a run: its weights file
+    hashed = ckpt.source.get("checkpoint", path) if runs.layout_of(fmt) else path  # a run: its weights file
     sha = file_sha256(hashed) if hashed is not None else None
     origin = {"format": fmt, "path": None if path is None else str(path), "sha256": sha}
     ckpt.source = {**ckpt.source, **origin}

@@ -28,7 +28,7 @@ from pathlib import Path
 from hnf_cli.errors import HnfError, HnfUsageError
 
 __all__ = ["DEFAULT_BUDGET_CAP_MB", "DEFAULT_BUDGET_FRACTION", "MAX_PICKLE_BYTES", "check_allocation",
-           "check_torch_archive", "memory_budget_bytes", "physical_memory_bytes"]
+           "check_regular_file", "check_torch_archive", "memory_budget_bytes", "physical_memory_bytes"]
 
 DEFAULT_BUDGET_FRACTION = 0.5
 """Share of physical memory one hnf process may allocate for what a file declares."""
@@ -37,6 +37,34 @@ DEFAULT_BUDGET_CAP_MB = 16384.0
 MAX_PICKLE_BYTES = 64 * 2**20
 """Largest ``data.pkl`` member accepted in a torch archive (hnf's are a few kB)."""
 BUDGET_ENV = "HNF_MAX_MEMORY_MB"
+
+
+def check_regular_file(path: str | Path, what: str) -> int:
+    """The size in bytes of ``path`` when it is a regular file (after symlinks); else :class:`HnfError`.
+
+    Called before any reader opens a file it was given: a device (``/dev/zero``), a FIFO with
+    no writer or a socket would read forever or block, and their reported size bounds nothing.
+
+    >>> check_regular_file("/dev/null", "checkpoint")
+    Traceback (most recent call last):
+    hnf_cli.errors.HnfError: checkpoint /dev/null is a character device, not a regular file; pass a file
+    """
+    import stat
+
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        from hnf_cli.errors import HnfFileNotFoundError
+
+        raise HnfFileNotFoundError(f"{what} {path} does not exist") from None
+    except OSError as exc:
+        raise HnfError(f"cannot read {what} {path} ({exc.strerror or type(exc).__name__})") from None
+    if stat.S_ISREG(info.st_mode):
+        return int(info.st_size)
+    kind = ("folder" if stat.S_ISDIR(info.st_mode) else "character device" if stat.S_ISCHR(info.st_mode)
+            else "block device" if stat.S_ISBLK(info.st_mode) else "FIFO (named pipe)" if stat.S_ISFIFO(info.st_mode)
+            else "socket" if stat.S_ISSOCK(info.st_mode) else "special file")
+    raise HnfError(f"{what} {path} is a {kind}, not a regular file; pass a file")
 
 
 MMAP_THRESHOLD_BYTES = 2**20

@@ -1,0 +1,86 @@
+"""Training-run folders hnf reads directly: one registry of layouts, asked in order.
+
+A layout is a framework's run folder as its trainer writes it (nerfstudio / sdfstudio,
+Neuralangelo, instant-nsr-pl, NeuS, ...). Each reader module registers one
+:class:`RunLayout`: ``find`` recognises the folder, its config or one of its checkpoints
+(cheaply, from names and small files only: nothing is unpickled), ``read`` builds the
+field. :func:`~hnf_cli.interop.sources.load_source` asks :func:`find_layout` first; a folder
+that no layout recognises gets :func:`unrecognised_folder`'s one line, which names every
+layout hnf looked for.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hnf_cli.errors import HnfError
+
+__all__ = ["LAYOUTS", "RunLayout", "find_layout", "layout_of", "unrecognised_folder"]
+
+
+@dataclass(frozen=True)
+class RunLayout:
+    """One framework's run-folder layout."""
+
+    format: str
+    """The ``source.format`` recorded in reports and imported checkpoints (``nerfstudio``, ...)."""
+    looks_for: str
+    """What hnf looks for in such a folder, for the message of an unrecognised one."""
+    find: Callable[[Path], Any]
+    """``path`` -> something truthy when ``path`` is this layout's folder, config or checkpoint."""
+    read: Callable[..., Any]
+    """``(path, options: SourceOptions, max_memory_mb) -> Checkpoint``."""
+
+
+def _nerfstudio() -> RunLayout:
+    from hnf_cli.interop import nerfstudio
+
+    def read(path: Path, options: Any, max_memory_mb: float | None) -> Any:
+        scene_frame = options.frame is not None or options.frame_from_mesh is not None
+        return nerfstudio.read_nerfstudio_run(path, step=options.step, scene_frame=scene_frame,
+                                              max_memory_mb=max_memory_mb)
+
+    return RunLayout("nerfstudio", "nerfstudio / sdfstudio (config.yml + nerfstudio_models/step-*.ckpt)",
+                     nerfstudio.find_run, read)
+
+
+LAYOUT_FACTORIES: list[Callable[[], RunLayout]] = [_nerfstudio]
+"""Each reader module's layout, built on first use (so importing this module imports no reader).
+A new reader appends its factory here."""
+
+_LAYOUTS: list[RunLayout] = []
+
+
+def layouts() -> list[RunLayout]:
+    """Every registered layout, in the order they are asked."""
+    if len(_LAYOUTS) != len(LAYOUT_FACTORIES):
+        _LAYOUTS[:] = [factory() for factory in LAYOUT_FACTORIES]
+    return list(_LAYOUTS)
+
+
+LAYOUTS = layouts
+"""Alias: ``LAYOUTS()`` lists the layouts."""
+
+
+def find_layout(path: Path) -> RunLayout | None:
+    """The layout that recognises ``path`` (a run folder, its config or a checkpoint), or None."""
+    path = Path(path)
+    for layout in layouts():
+        if layout.find(path):
+            return layout
+    return None
+
+
+def layout_of(fmt: str) -> RunLayout | None:
+    """The layout whose format is ``fmt``, or None."""
+    return next((layout for layout in layouts() if layout.format == fmt), None)
+
+
+def unrecognised_folder(path: Path) -> HnfError:
+    """The one-line error for a folder that no layout recognises (it names what was looked for)."""
+    looked = "; ".join(layout.looks_for for layout in layouts())
+    return HnfError(f"{path} is a folder hnf does not recognise as a training run; it looked for: {looked}. "
+                    "Pass a run folder of one of these, or a field file (an hnf .ckpt, .ingp, .pt2, ...)")
