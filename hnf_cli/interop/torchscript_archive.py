@@ -16,6 +16,18 @@ knows (and no TorchBind class), and that the code defines no ``__setstate__`` an
 TorchBind class or operator namespace besides aten and prim; after loading, that the
 forward's inlined graph calls only aten / prim operators that touch no file, without forks
 or calls left to resolve at run time.
+
+Traced files (``torch.jit.trace``, which stores its example inputs by default in torch 2.13:
+``_store_inputs=True``) also hold ``traced_inputs.pkl`` (``{method name: [example inputs]}``: tensors, lists and
+dicts of them) and one ``traced_inputs/N`` record per input tensor, written empty
+(``skip_tensor_data`` in torch's ``export_module.cpp``: only shapes are kept). ``torch.jit.load``
+reads them only with ``_restore_shapes=True`` (``import.cpp``), which hnf never passes, and
+with it would read each empty record as a whole storage (past its buffer). hnf skips them
+at load but audits them anyway, as strictly as ``data.pkl``, so that a torch that reads them
+by default cannot be handed code or a storage larger than its record: the pickle may name
+tensors and TorchScript's type tags only (no class: an example input is never an object),
+every record it declares must exist, be empty or hold its whole storage, and every record
+must be declared.
 """
 
 from __future__ import annotations
@@ -42,7 +54,8 @@ __all__ = ["read_torchscript_module", "check_script_graph"]
 
 FIX = "script or trace a module of plain tensor operations and save it with torch.jit.save"
 MEMBERS = re.compile(r"(data\.pkl|constants\.pkl|version|byteorder|\.data/version|\.data/serialization_id"
-                     r"|data/\d+|constants/\d+|code/[A-Za-z0-9_./]+\.py(\.debug_pkl)?|extra/[^/]+)\Z")
+                     r"|data/\d+|constants/\d+|code/[A-Za-z0-9_./]+\.py(\.debug_pkl)?|extra/[^/]+"
+                     r"|traced_inputs\.pkl|traced_inputs/\d+)\Z")
 SCRIPT_GLOBALS = frozenset({
     "builtins set", "torch.jit._pickle build_intlist",
     "torch.jit._pickle build_tensorlist", "torch.jit._pickle build_doublelist", "torch.jit._pickle build_boollist",
@@ -78,38 +91,66 @@ def _is_code(member: str) -> bool:
 
 def _check_archive(path: Path, what: str) -> None:
     root, members = archive_members(path, what, FIX)
-    sizes = {m.filename[len(root) + 1:]: m.file_size for m in members}
+    names = {member.filename: member.filename[len(root) + 1:] for member in members}
+    for name in names.values():  # every name first: a record is judged by its name before its content
+        if not MEMBERS.match(name):
+            raise UnsafeFileError(f"{what} holds {name}, which torch.jit.save does not write, so it was not "
+                                  f"loaded; {FIX} ({TRUST_FLAG} loads it anyway)")
+    sizes = {names[m.filename]: m.file_size for m in members}
+    traced: set[str] = set()
     with zipfile.ZipFile(path) as archive:
         for member in members:
-            name = member.filename[len(root) + 1:]
-            if not MEMBERS.match(name):
-                raise UnsafeFileError(f"{what} holds {name}, which torch.jit.save does not write, so it was not "
-                                      f"loaded; {FIX} ({TRUST_FLAG} loads it anyway)")
-            if name.endswith("pkl"):
+            name = names[member.filename]
+            if name == TRACED_INPUTS:
+                data = archive.read(member)
+                check_pickle_globals(data, f"{what}: {name}", _traced_input_global, FIX)
+                traced = _check_storages(data, "traced_inputs", sizes, f"{what}: {name}", empty_records=True)
+            elif name.endswith("pkl"):
                 data = archive.read(member)
                 check_pickle_globals(data, f"{what}: {name}", _script_global, FIX)
                 if name in ("data.pkl", "constants.pkl"):
                     _check_storages(data, name.removesuffix(".pkl"), sizes, f"{what}: {name}")
             elif name.endswith(".py"):
                 _check_code(archive.read(member).decode("utf-8", "replace"), f"{what}: {name}")
+    _check_traced_records(sizes, traced, what)
+
+
+TRACED_INPUTS = "traced_inputs.pkl"
+"""The example inputs ``torch.jit.trace`` stores (see the module doc: audited, never loaded)."""
+
+
+def _check_traced_records(sizes: dict[str, int], declared: set[str], what: str) -> None:
+    """Every ``traced_inputs/N`` record is one ``traced_inputs.pkl`` declares, as torch writes them."""
+    for record in sorted(sizes):
+        if record.startswith("traced_inputs/") and record not in declared:
+            raise UnsafeFileError(f"{what} holds {record}, which no traced_inputs.pkl in it declares "
+                                  f"(torch.jit.save writes one record per traced input), so it was not loaded; {FIX}")
 
 
 STORAGE_BYTES = {"Float": 4, "Double": 8, "Half": 2, "BFloat16": 2, "Long": 8, "Int": 4, "Short": 2, "Char": 1,
                  "Byte": 1, "Bool": 1, "ComplexFloat": 8, "ComplexDouble": 16}
 
 
-def _check_storages(data: bytes, folder: str, sizes: dict[str, int], what: str) -> None:
-    """Every storage a pickle declares fits in its record: TorchScript's C++ unpickler sizes a
-    storage from the pickle, so a larger count reads and writes past the record's buffer."""
+def _check_storages(data: bytes, folder: str, sizes: dict[str, int], what: str,
+                    empty_records: bool = False) -> set[str]:
+    """The records of the storages a pickle declares, each checked to fit in its record:
+    TorchScript's C++ unpickler sizes a storage from the pickle, so a larger count reads and
+    writes past the record's buffer. ``empty_records``: a record may also be empty (torch
+    writes traced inputs without their data; nothing reads them, see the module doc)."""
+    records: set[str] = set()
     for key, kind, numel in pickle_storages(data, what):
         record = f"{folder}/{key}"
+        records.add(record)
         itemsize = STORAGE_BYTES.get(kind.removeprefix("torch ").removesuffix("Storage"))
         if itemsize is None or record not in sizes:
             raise UnsafeFileError(f"{what} declares a {kind} storage {key!r} that the archive does not hold as a "
                                   f"plain record; {FIX}")
+        if empty_records and sizes[record] == 0 and isinstance(numel, int) and numel >= 0:
+            continue
         if not isinstance(numel, int) or numel < 0 or numel * itemsize > sizes[record]:
             raise UnsafeFileError(f"{what} declares {numel} elements for {record}, which holds {sizes[record]} bytes "
                                   f"(loading it would read and write past the data); the file is damaged or crafted")
+    return records
 
 
 def pickle_storages(data: bytes, what: str) -> list[tuple[str, str, Any]]:
@@ -149,6 +190,12 @@ def pickle_storages(data: bytes, what: str) -> list[tuple[str, str, Any]]:
         raise HnfError(f"{what} is not a whole pickle ({type(exc).__name__}); the file is damaged") from None
     return found
 
+
+
+def _traced_input_global(name: str) -> bool:
+    """Globals of ``traced_inputs.pkl``: tensors and TorchScript's type tags and list helpers;
+    never a class (an example input is a tensor, or a list, tuple or dict of them)."""
+    return _script_global(name) and not CLASS_GLOBAL.match(name)
 
 
 def _script_global(name: str) -> bool:

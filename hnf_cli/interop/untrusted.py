@@ -61,6 +61,12 @@ def archive_members(path: Path, what: str, fix: str) -> tuple[str, list[zipfile.
     if len(roots) != 1 or any("/" not in m.filename for m in members):
         raise HnfError(f"{what} {path} does not keep its members in one top folder as torch writes them "
                        f"(found {sorted(roots)[:3]}); {fix}")
+    seen: set[str] = set()
+    for member in members:  # the audit would size one copy and torch's reader might load the other
+        if member.filename in seen:
+            raise UnsafeFileError(f"{what} {path} holds {member.filename[:80]!r} twice, which torch never writes, "
+                                  f"so it was not loaded; {fix}")
+        seen.add(member.filename)
     return roots.pop(), members
 
 
