@@ -270,3 +270,62 @@ def test_a_bad_budget_variable_is_a_usage_error(tiny, tmp_path, capsys, monkeypa
                            capsys)
     assert_one_line_error(code, err, 2, "HNF_MAX_MEMORY_MB", needle)
     assert not (tmp_path / "o.h5").exists()
+
+
+def _shared_tuple_bomb(depth: int) -> bytes:
+    """Pickle opcodes of the key ``(t_0, ..., t_depth)``, ``t_0 = ()``, ``t_k = (t_{k-1}, t_{k-1})``
+    through the memo, and a None value: 2^depth parts to hash though the opcodes are 14 depth bytes."""
+    import struct
+
+    ops = b"(" + b")" + b"r" + struct.pack("<I", 10**5)  # MARK, EMPTY_TUPLE, LONG_BINPUT
+    for k in range(1, depth + 1):
+        get = b"j" + struct.pack("<I", 10**5 + k - 1)  # LONG_BINGET
+        ops += get + get + b"\x86" + b"r" + struct.pack("<I", 10**5 + k)  # TUPLE2, LONG_BINPUT
+    return ops + b"t" + b"N" + b"s"  # TUPLE (of the mark), NONE, SETITEM
+
+
+def test_a_pickle_of_shared_tuples_is_refused_before_it_hangs(tiny, tmp_path):
+    # weights_only allows tuples and the memo; hashing the 2^64-part key would never end
+    bomb = tmp_path / "bomb.ckpt"
+    with zipfile.ZipFile(tiny.checkpoint) as old, zipfile.ZipFile(bomb, "w", zipfile.ZIP_STORED) as new:
+        for info in old.infolist():
+            data = old.read(info)
+            if info.filename.endswith("data.pkl"):
+                assert data[:5] == b"\x80\x02}q\x00", data[:8]  # PROTO 2, EMPTY_DICT, BINPUT 0
+                data = data[:5] + _shared_tuple_bomb(64) + data[5:]
+            new.writestr(info.filename, data)
+    result = run_limited(["normals", str(bomb), "--n", "16", "-o", str(tmp_path / "o.h5")], tmp_path)
+    assert_refused(result, "data.pkl", "shared references")
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_pickle_expansion_counts_shared_references_and_passes_real_checkpoints(tiny):
+    import pickle
+
+    from hnf_cli.io.limits import MAX_PICKLE_EXPANSION, check_pickle_expansion
+
+    # t_k counts 1 + 2 size(t_{k-1}) = 2^(k+1) - 1 parts, the key 1 + their sum; SETITEM adds key + value
+    depth = 12
+    parts = check_pickle_expansion(b"\x80\x02}" + _shared_tuple_bomb(depth) + b".", "x", "fix")
+    assert parts == 1 + (1 + sum(2 ** (k + 1) - 1 for k in range(depth + 1))) + 1
+    with pytest.raises(HnfError, match="shared references"):
+        check_pickle_expansion(b"\x80\x02}" + _shared_tuple_bomb(24) + b".", "x", "fix")
+    for obj in ({"a": [1, 2.0, "x", None, (True, b"y")], "b": {1, 2}}, [[i] for i in range(100)]):
+        for protocol in range(pickle.HIGHEST_PROTOCOL + 1):  # each protocol's opcodes are read
+            assert 0 < check_pickle_expansion(pickle.dumps(obj, protocol=protocol), "x", "fix") < 1000
+    with pytest.raises(HnfError, match="damaged"):
+        check_pickle_expansion(pickle.dumps([1, 2, 3])[:-3], "x", "fix")
+    # a checkpoint with thousands of tensors and an Adam state (as nerfstudio's) stays far below
+    model = torch.nn.ModuleList(torch.nn.Linear(4, 4) for _ in range(1500))
+    optimizer = torch.optim.Adam(model.parameters())
+    for p in model.parameters():
+        p.grad = torch.zeros_like(p)
+    optimizer.step()
+    buffer = io.BytesIO()
+    torch.save({"step": 3, "pipeline": model.state_dict(), "optimizers": {"fields": optimizer.state_dict()}}, buffer)
+    with zipfile.ZipFile(buffer) as archive:
+        pickled = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
+    assert check_pickle_expansion(pickled, "x", "fix") < MAX_PICKLE_EXPANSION // 20
+    with zipfile.ZipFile(tiny.checkpoint) as archive:
+        pickled = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
+    assert check_pickle_expansion(pickled, "x", "fix") < 10**4

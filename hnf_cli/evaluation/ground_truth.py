@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from hnf_cli.errors import HnfError, HnfUsageError
-from hnf_cli.geometry.mesh import check_count, check_mesh_arrays, sample_surface
+from hnf_cli.geometry.mesh import check_count, check_mesh_arrays, load_trimesh, sample_surface
 
 __all__ = [
     "GROUND_TRUTH_VERSION",
@@ -236,13 +236,19 @@ def load_mesh_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     vertices : np.ndarray, shape (V, 3), float64
     faces : np.ndarray, shape (F, 3), int64
     """
-    import trimesh
+    from hnf_cli.io.limits import check_regular_file
+    from hnf_cli.io.ply_header import check_ply_file
 
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise HnfUsageError(f"mesh file {path} does not exist; check the path")
+    check_regular_file(path, "mesh file")  # a folder, device or FIFO is refused unopened
+    if path.suffix.lower() == ".ply":
+        check_ply_file(path, "mesh file")  # its declared counts against its size, before trimesh allocates
     try:
-        mesh = trimesh.load(str(path), process=False, force="mesh")
+        mesh = load_trimesh(path, "mesh file", process=False, force="mesh")  # opens no mtllib/texture/buffer file
+    except HnfError:
+        raise
     except Exception as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise HnfError(f"cannot read mesh {path}: {first}") from exc
@@ -250,6 +256,9 @@ def load_mesh_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if faces.ndim != 2 or faces.shape[0] == 0:
         raise HnfError(f"mesh {path} has no triangles; pass a triangle mesh")
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    if faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(vertices):
+        raise HnfError(f"mesh {path}: its faces index vertices {faces.min()}..{faces.max()} but it has {len(vertices)} "
+                       "vertices; the file is corrupt or crafted")
     unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
     faces = inverse.reshape(-1)[faces]
     keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])

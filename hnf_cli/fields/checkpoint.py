@@ -35,7 +35,7 @@ from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
 from hnf_cli.fields.config import FieldConfig
 from hnf_cli.fields.field import HybridField, NormalizedField, field_memory_bytes, parameter_shapes
 from hnf_cli.io.atomic import atomic_output
-from hnf_cli.io.limits import check_allocation, check_torch_archive, memory_budget_bytes
+from hnf_cli.io.limits import check_allocation, check_regular_file, check_torch_archive, memory_budget_bytes
 
 FORMAT_NAME = "hnf-field"
 FORMAT_VERSION = 4
@@ -155,7 +155,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", *,
                                    "checkpoints)")
     if path.is_dir():
         raise HnfError(f"checkpoint {path} is a folder, not a file; pass the .ckpt file inside it")
-    if path.stat().st_size == 0:
+    # a device, FIFO or socket is refused unopened: /dev/zero would read until out of memory, a FIFO block
+    if check_regular_file(path, "checkpoint") == 0:
         raise HnfError(f"checkpoint {path} is empty (0 bytes); {recreate}")
     if not zipfile.is_zipfile(path):
         raise HnfError(f"{path} is not an hnf checkpoint (not a torch zip archive; corrupt or truncated?); "
@@ -213,6 +214,9 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", *,
     if bad:
         raise HnfError(f"checkpoint {path} holds NaN or infinite weights ({', '.join(bad[:3])}), so training "
                        f"diverged; {recreate} and a lower --lr")
+    if not isinstance(data.get("source") or {}, dict):
+        raise HnfError(f"checkpoint {path} is damaged: its source record is a {type(data['source']).__name__}, not a "
+                       f"table; {recreate}")
     module.to(device).eval()
     return Checkpoint(field=module, center=center, scale=scale, source=data.get("source") or {},
                       training=data.get("training") or {}, parent=data.get("parent"),
@@ -255,11 +259,22 @@ def weights_mismatch(state: Any, expected: dict[str, torch.Size]) -> str | None:
         value = state[name]
         if not isinstance(value, torch.Tensor):
             return f"{name} is not a tensor"
+        if value.layout != torch.strided:
+            return f"{name} is a {str(value.layout).removeprefix('torch.')} tensor, not a dense (strided) one"
+        if value.device.type != "cpu":
+            return f"{name} is a {value.device.type} tensor, not one on the CPU (a meta tensor holds no values)"
         if value.shape != shape:
             return f"{name} has shape {tuple(value.shape)}, the config needs {tuple(shape)}"
         if not value.is_floating_point():
             return f"{name} holds {value.dtype}, not floats"
+        if value.dtype not in WEIGHT_DTYPES:
+            return (f"{name} holds {str(value.dtype).removeprefix('torch.')}, not one of "
+                    f"{', '.join(str(d).removeprefix('torch.') for d in WEIGHT_DTYPES)}")
     return None
+
+
+WEIGHT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+"""Float types a checkpoint's weights may hold (float8 and complex are refused: no field trains in them)."""
 
 
 def _reason(exc: BaseException) -> str:

@@ -22,10 +22,53 @@ class Mesh:
     path: str | None = None
 
 
-def load_mesh(path: str | Path) -> Mesh:
-    """Read a watertight triangle mesh; raise HnfError with a clear reason otherwise."""
+class _NoSideFiles:
+    """A trimesh resolver that opens nothing: an OBJ's ``mtllib``, a PLY's texture and a glTF's
+    buffer or image ``uri`` name files (a FIFO, ``/dev/zero``, anything readable) that hnf never
+    reads; asking for one is an OSError (trimesh then skips materials, or fails on a buffer)."""
+
+    def get(self, name: str) -> bytes:
+        raise OSError(f"hnf does not read files a mesh refers to ({str(name)[:60]!r})")
+
+    __getitem__ = get
+
+    def keys(self) -> list[str]:
+        return []
+
+    def __contains__(self, name: object) -> bool:
+        return False
+
+    def namespaced(self, namespace: str) -> _NoSideFiles:
+        return self
+
+    def write(self, name: str, data: object) -> None:
+        raise OSError("hnf writes no files through a mesh resolver")
+
+
+def load_trimesh(path: str | Path, what: str = "mesh", **options: object) -> object:
+    """``trimesh.load`` of the regular file ``path`` (checked by the caller) that opens no other file.
+
+    The file is opened here and handed over with its suffix as type, no materials and a resolver
+    that refuses every side file (:class:`_NoSideFiles`), so a crafted ``mtllib`` or buffer ``uri``
+    naming a FIFO or device cannot block or feed it. ``options`` go to ``trimesh.load``
+    (``process``, ``force``). A PLY's list rows are then checked against their declared counts
+    (:func:`~hnf_cli.io.ply_header.check_ply_lists`; ``what`` names the file's role in its message).
+    """
     import trimesh
 
+    from hnf_cli.io.ply_header import check_ply_lists
+
+    path = Path(path)
+    with open(path, "rb") as handle:
+        loaded = trimesh.load(handle, file_type=path.suffix.lower().lstrip(".") or None, resolver=_NoSideFiles(),
+                              skip_materials=True, **options)
+    if path.suffix.lower() == ".ply":
+        check_ply_lists(path, loaded, what)
+    return loaded
+
+
+def load_mesh(path: str | Path) -> Mesh:
+    """Read a watertight triangle mesh; raise HnfError with a clear reason otherwise."""
     path = Path(path)
     if not path.exists():
         raise HnfFileNotFoundError(f"mesh {path} does not exist; check the path")
@@ -34,10 +77,17 @@ def load_mesh(path: str | Path) -> Mesh:
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise HnfUsageError(f"mesh {path} has unsupported format {path.suffix or '(none)'!r}; "
                             f"use one of {', '.join(MESH_SUFFIXES)}")
-    if path.stat().st_size == 0:
+    from hnf_cli.io.limits import check_regular_file
+    from hnf_cli.io.ply_header import check_ply_file
+
+    if check_regular_file(path, "mesh") == 0:  # a device or FIFO is refused unopened
         raise HnfError(f"mesh {path} is empty (0 bytes); pass a closed triangle mesh")
+    if path.suffix.lower() == ".ply":
+        check_ply_file(path, "mesh")  # its declared counts against its size, before trimesh allocates
     try:
-        loaded = trimesh.load(path, force="mesh", process=True)
+        loaded = load_trimesh(path, "mesh", force="mesh", process=True)
+    except HnfError:
+        raise
     except Exception as exc:
         reason = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
         raise HnfError(f"cannot read mesh {path}: {reason}; is it really a {path.suffix} mesh file?") from None

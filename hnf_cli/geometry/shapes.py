@@ -75,13 +75,38 @@ class Torus:
         return {k: v for k, v in asdict(self).items() if k != "name"}
 
 
+SHAPE_BOUNDS = {"sphere": {"radius": (0.1, 1.0)}, "torus": {"major": (0.1, 0.95), "minor": (0.05, 0.45)}}
+"""Accepted range (low, high) of each shape parameter, in the units of the normalised cube
+[-1, 1]^m that analytic fields are fitted in. The surface must lie inside the cube (sphere
+radius <= 1; torus major + minor <= 1) and be a ring torus (minor < major); the lower ends
+keep its area above about 0.1, where :func:`sample_shape_surface`'s shell sampling of the
+whole cube still takes seconds (a sphere of radius 0.05 took 14 s for 20000 samples on a
+loaded machine; an absurd radius such as 1e308 would sample forever)."""
+
+
 def make_shape(name: str, **params: Any) -> Sphere | Torus:
-    """Build an analytic shape by name (``sphere`` or ``torus``)."""
-    if name == "sphere":
-        return Sphere(**params)
-    if name == "torus":
-        return Torus(**params)
-    raise HnfUsageError(f"unknown shape {name!r}; choose one of {', '.join(SHAPES)}")
+    """Build an analytic shape by name (``sphere`` or ``torus``), its parameters checked against
+    :data:`SHAPE_BOUNDS` (an :class:`HnfUsageError` naming the parameter otherwise)."""
+    import math
+
+    if not isinstance(name, str) or name not in SHAPE_BOUNDS:
+        raise HnfUsageError(f"unknown shape {str(name)[:40]!r}; choose one of {', '.join(SHAPES)}")
+    bounds = SHAPE_BOUNDS[name]
+    for key, value in params.items():
+        if key not in bounds:
+            raise HnfUsageError(f"shape {name} has no parameter {str(key)[:40]!r}; it takes {', '.join(bounds)}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise HnfUsageError(f"shape {name} parameter {key} must be a finite number, got {repr(value)[:40]}")
+        low, high = bounds[key]
+        if not low <= value <= high:
+            raise HnfUsageError(f"shape {name} parameter {key} = {value:.6g} is outside {low:g}..{high:g} (units of "
+                                "the normalised cube [-1, 1])")
+    values = {key: float(value) for key, value in params.items()}
+    shape = Sphere(**values) if name == "sphere" else Torus(**values)
+    if isinstance(shape, Torus) and not (shape.minor < shape.major and shape.major + shape.minor <= 1.0):
+        raise HnfUsageError(f"shape torus needs minor < major and major + minor <= 1 (a ring torus inside the "
+                            f"normalised cube), got major {shape.major:.6g}, minor {shape.minor:.6g}")
+    return shape
 
 
 def sample_shape_surface(shape: Sphere | Torus, count: int, generator: torch.Generator, dim: int = 3) -> torch.Tensor:

@@ -26,7 +26,7 @@ from hnf_cli.interop.tcnn_config import (
     unpack_params,
     with_input_map,
 )
-from hnf_cli.io.limits import memory_budget_bytes
+from hnf_cli.io.limits import check_allocation, check_regular_file, memory_budget_bytes
 
 PARAM_TYPES = {"__half": np.float16, "half": np.float16, "float": np.float32}
 SNAPSHOT_VERSION = 1
@@ -47,8 +47,10 @@ def read_snapshot_object(path: Path, max_memory_mb: float | None = None) -> dict
     import msgpack
 
     budget = memory_budget_bytes(max_memory_mb)
-    data = path.read_bytes()
     fix = "re-save it from instant-ngp (Snapshot > Save)"
+    size = check_regular_file(path, "instant-ngp snapshot")  # a device or FIFO is refused unopened
+    check_allocation(f"instant-ngp snapshot {path}", size, budget, "raise HNF_MAX_MEMORY_MB if the file is real")
+    data = path.read_bytes()
     if snapshot_kind(data[:2]) == "ingp":
         inflater = zlib.decompressobj()
         try:

@@ -6,11 +6,15 @@ A run folder holds ``config.yml`` (the trainer's config, ``yaml.dump`` of Python
 the SDF network's under ``_model.field.``. hnf takes the run folder, its ``config.yml`` or a
 checkpoint in it, and:
 
-- parses ``config.yml`` with a YAML loader that builds no Python objects: every
-  ``!!python/...`` tag becomes a plain mapping, list or string (never ``yaml.Loader``);
+- parses ``config.yml`` with :func:`~hnf_cli.io.safe_yaml.load_plain_yaml`, which builds no
+  Python objects (every ``!!python/...`` tag becomes a plain mapping, list or string; never
+  ``yaml.Loader``) and bounds its size, depth and expanded aliases;
 - takes the SDF field's settings from ``pipeline.model.sdf_field`` (a model without one, a
-  NeRF, is refused) and checks ``--step N``'s checkpoint (default: the latest) with
-  ``torch.load(weights_only=True)`` after the archive checks every reader makes;
+  NeRF, is refused; so is a field whose ``__class__`` / ``_target`` is not nerfstudio's or
+  sdfstudio's SDFField), each key declared in a :class:`~hnf_cli.interop.config_schema.Setting`
+  table and checked (strict types, ranges) before it is used, and checks ``--step N``'s
+  checkpoint (default: the latest) with ``torch.load(weights_only=True)`` after the archive
+  checks every reader makes;
 - rebuilds the network with hnf's own code (:class:`~hnf_cli.fields.nerfstudio_sdf.NerfstudioSdf`,
   its grid in tiny-cuda-nn's layout), SDF channel only;
 - takes the frame from ``dataparser_transforms.json`` when the run has one that is not the
@@ -20,7 +24,6 @@ checkpoint in it, and:
 
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import replace
 from pathlib import Path
@@ -31,8 +34,10 @@ import torch
 from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint, weights_mismatch
 from hnf_cli.fields.nerfstudio_sdf import NerfstudioSdf, NerfstudioSdfConfig, nerfstudio_parameter_shapes
-from hnf_cli.io.limits import check_allocation, check_torch_archive, memory_budget_bytes
+from hnf_cli.interop.config_schema import Setting, read_settings, short
+from hnf_cli.io.limits import check_allocation, check_regular_file, check_torch_archive, memory_budget_bytes
 from hnf_cli.io.safe_json import parse_json
+from hnf_cli.io.safe_yaml import load_plain_yaml
 
 __all__ = ["find_run", "is_run", "load_run_config", "read_nerfstudio_run", "sdf_field_config"]
 
@@ -40,24 +45,49 @@ CONFIG_NAMES = ("config.yml", "config.yaml")
 MODEL_DIRS = ("nerfstudio_models", "sdfstudio_models")
 FIELD_PREFIX = "_model.field."
 MAX_CONFIG_BYTES = 4 * 2**20
-STEP = re.compile(r"step-(\d+)\.ckpt\Z")
+STEP = re.compile(r"step-([0-9]+)\.ckpt\Z")
+CONFIG_MARK = b"!!python/object:nerfstudio."
+"""What a nerfstudio / sdfstudio ``config.yml`` holds in its first line (sdfstudio's package is
+also named ``nerfstudio``)."""
 FIX = "pass the run folder nerfstudio / sdfstudio wrote (config.yml and nerfstudio_models/step-*.ckpt)"
+
+
+def _has_model_dir(run: Path) -> bool:
+    return any((run / name).is_dir() for name in MODEL_DIRS)
+
+
+def _names_nerfstudio(config: Path) -> bool:
+    """Whether a regular file's first 4 kB hold nerfstudio's tags (``yaml.dump`` writes its root's first)."""
+    try:
+        if not config.is_file():
+            return False
+        with config.open("rb") as handle:
+            return CONFIG_MARK in handle.read(4096)
+    except OSError:
+        return False
 
 
 def find_run(path: Path) -> tuple[Path, Path | None] | None:
     """(config.yml, checkpoint given or None) when ``path`` is a run folder, its config or one
-    of its checkpoints; else None."""
+    of its checkpoints; else None.
+
+    A config counts when its folder holds ``nerfstudio_models/`` (or ``sdfstudio_models/``) or it
+    names nerfstudio's classes; one that is not a regular file is recognised too (the reader then
+    says what it is), so that other frameworks' ``config.yaml`` are left to their readers.
+    """
     path = Path(path)
+    if path.suffix.lower() in (".yml", ".yaml"):
+        if path.exists() and (_has_model_dir(path.parent) or _names_nerfstudio(path)):
+            return path, None
+        return None
     if path.is_dir():
         for name in CONFIG_NAMES:
-            if (path / name).is_file():
+            if (path / name).exists() and (_has_model_dir(path) or _names_nerfstudio(path / name)):
                 return path / name, None
         return None
-    if path.suffix.lower() in (".yml", ".yaml") and path.is_file():
-        return path, None
     if path.suffix == ".ckpt" and path.parent.name in MODEL_DIRS:
         for name in CONFIG_NAMES:
-            if (path.parent.parent / name).is_file():
+            if (path.parent.parent / name).exists():
                 return path.parent.parent / name, path
     return None
 
@@ -67,64 +97,13 @@ def is_run(path: Path) -> bool:
     return find_run(path) is not None
 
 
-def _loader() -> type:
-    import yaml
-
-    class PlainLoader(yaml.SafeLoader):
-        """SafeLoader that reads Python tags as data: objects become mappings (with their class
-        name under ``__class__``), applications their arguments, names their dotted name."""
-
-    def construct(loader: Any, node: Any) -> Any:
-        if isinstance(node, yaml.MappingNode):
-            return loader.construct_mapping(node, deep=True)
-        if isinstance(node, yaml.SequenceNode):
-            return loader.construct_sequence(node, deep=True)
-        return loader.construct_scalar(node)
-
-    def python_object(loader: Any, suffix: str, node: Any) -> Any:
-        value = construct(loader, node)
-        if isinstance(value, dict):
-            return {**value, "__class__": suffix}
-        return value
-
-    def python_apply(loader: Any, suffix: str, node: Any) -> Any:
-        value = construct(loader, node)
-        args = value.get("args", []) if isinstance(value, dict) else value
-        if suffix.split(".")[-1].endswith("Path"):  # pathlib.PosixPath (3.11: parts; 3.13: one string)
-            parts = args if isinstance(args, list) else [args]
-            return "/".join(str(p) for p in parts) if parts else "."
-        return {"__apply__": suffix, "args": args}
-
-    def python_name(loader: Any, suffix: str, node: Any) -> Any:
-        return suffix
-
-    def python_scalar(loader: Any, suffix: str, node: Any) -> Any:
-        return construct(loader, node)  # !!python/tuple, /str, /bool, ...: the plain value
-
-    prefix = "tag:yaml.org,2002:python/"
-    PlainLoader.add_multi_constructor(prefix + "object/apply:", python_apply)
-    PlainLoader.add_multi_constructor(prefix + "object/new:", python_apply)
-    PlainLoader.add_multi_constructor(prefix + "object:", python_object)
-    PlainLoader.add_multi_constructor(prefix + "name:", python_name)
-    PlainLoader.add_multi_constructor(prefix + "module:", python_name)
-    PlainLoader.add_multi_constructor(prefix, python_scalar)
-    return PlainLoader
-
-
 def load_run_config(path: Path) -> dict[str, Any]:
-    """``config.yml`` as plain data (no Python object is constructed)."""
-    import yaml
-
-    size = path.stat().st_size
-    if size > MAX_CONFIG_BYTES:
-        raise HnfError(f"{path} is {size} bytes, far larger than a nerfstudio config; {FIX}")
-    try:
-        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_loader())  # noqa: S506 - builds plain data only
-    except (yaml.YAMLError, UnicodeDecodeError, RecursionError, ValueError, TypeError) as exc:
-        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-        raise HnfError(f"{path} is not a readable nerfstudio config ({reason}); {FIX}") from None
+    """``config.yml`` as plain data (no Python object is constructed; bounded, see
+    :func:`~hnf_cli.io.safe_yaml.load_plain_yaml`)."""
+    data = load_plain_yaml(path, "nerfstudio config", FIX, max_bytes=MAX_CONFIG_BYTES)
     if not isinstance(data, dict):
-        raise HnfError(f"{path} is not a nerfstudio config (not a mapping); {FIX}")
+        raise HnfError(f"nerfstudio config {path} is not a nerfstudio config (it holds {short(data)}, not a "
+                       f"mapping); {FIX}")
     return data
 
 
@@ -132,50 +111,103 @@ def _table(value: Any) -> dict[str, Any]:
     return value if isinstance(value, dict) else {}
 
 
+SDF_FIELD_CLASSES = {"nerfstudio.fields.sdf_field.SDFFieldConfig": "nerfstudio.fields.sdf_field.SDFField"}
+"""The field configs hnf reads (``__class__`` tag -> its ``_target``): nerfstudio's and sdfstudio's
+(whose package is also named ``nerfstudio``) SDFField."""
+
+COMMON_SETTINGS = (
+    Setting("num_layers", int, 8, low=1, high=32), Setting("hidden_dim", int, 256, low=1, high=4096),
+    Setting("geo_feat_dim", int, 256, low=0, high=4096), Setting("num_levels", int, 16, low=1, high=64),
+    Setting("log2_hashmap_size", int, 19, low=4, high=30), Setting("base_res", int, 16, low=1, high=2**16),
+    Setting("max_res", int, 2048, low=1, high=2**20), Setting("use_position_encoding", bool, True),
+    Setting("weight_norm", bool, True), Setting("encoding_type", str, "hash"), Setting("off_axis", bool, False))
+"""``sdf_field`` keys both flavours use (ranges: those :class:`NerfstudioSdfConfig` accepts)."""
+NERFSTUDIO_SETTINGS = COMMON_SETTINGS + (
+    Setting("use_grid_feature", bool, True), Setting("use_hash", bool, True),
+    Setting("features_per_level", int, 2, low=1, high=64), Setting("smoothstep", bool, True))
+"""nerfstudio's ``SDFFieldConfig`` keys (``yaml.dump`` writes them all; the defaults serve
+hand-written configs)."""
+SDFSTUDIO_SETTINGS = COMMON_SETTINGS + (
+    Setting("use_grid_feature", bool, False),
+    Setting("hash_features_per_level", int, 2, low=1, high=64, name="features_per_level"),
+    Setting("hash_smoothstep", bool, True, name="smoothstep"),
+    Setting("position_encoding_max_degree", int, 6, low=0, high=32, name="pe_frequencies"))
+"""sdfstudio's ``SDFFieldConfig`` keys."""
+SDFSTUDIO_MODEL_SETTINGS = (
+    Setting("scene_contraction_norm", str, "inf", choices=("inf", "l2", "none"), name="contraction"),)
+"""sdfstudio's ``pipeline.model`` keys (nerfstudio's SurfaceModel always contracts with the inf norm)."""
+SETTINGS_FIX = "is it the config.yml nerfstudio / sdfstudio's trainer wrote?"
+
+
+def _dotted(value: Any) -> str:
+    """A class name from a config for a message: itself when it is a short dotted name, else :func:`short`."""
+    if isinstance(value, str) and re.fullmatch(r"[\w.+-]{1,100}", value):
+        return value
+    return short(value)
+
+
+def _run_description(config: dict[str, Any], model: dict[str, Any]) -> str:
+    method, model_class = config.get("method_name"), model.get("__class__")
+    model_name = _dotted(model_class).split(".")[-1] if isinstance(model_class, str) else None
+    if method is not None:
+        return f"a {_dotted(method)} run" + (f" ({model_name})" if model_name else "")
+    return f"a run of {model_name}" if model_name else "a run whose config names no method"
+
+
+def _check_field_class(field: dict[str, Any], what: str) -> None:
+    """Refuse a field whose ``__class__`` tag or ``_target`` is not an SDF field hnf reads."""
+    known = ", ".join(SDF_FIELD_CLASSES)
+    tag, target = field.get("__class__"), field.get("_target")
+    if tag is not None and tag not in SDF_FIELD_CLASSES:
+        raise HnfError(f"{what}: the SDF field is a {_dotted(tag)}, which hnf does not know (it reads {known})")
+    targets = [SDF_FIELD_CLASSES[tag]] if tag is not None else list(SDF_FIELD_CLASSES.values())
+    if "_target" in field and target not in targets:
+        raise HnfError(f"{what}: the SDF field's _target is {_dotted(target)}, not a field hnf reads (it reads "
+                       f"{', '.join(targets)})")
+
+
 def sdf_field_config(config: dict[str, Any], what: str) -> tuple[NerfstudioSdfConfig, dict[str, Any]]:
-    """The network settings of a run's ``pipeline.model.sdf_field`` and a summary of the run."""
+    """The network settings of a run's ``pipeline.model.sdf_field`` and a summary of the run.
+
+    Every key used is declared in :data:`NERFSTUDIO_SETTINGS` / :data:`SDFSTUDIO_SETTINGS` and checked
+    (strict types, ranges) by :func:`~hnf_cli.interop.config_schema.read_settings` before it is used.
+    """
     model = _table(_table(config.get("pipeline")).get("model"))
-    model_class = str(model.get("__class__", "?")).split(".")[-1]
     field = model.get("sdf_field")
     if not isinstance(field, dict):
-        raise HnfError(f"{what} is a {config.get('method_name', model_class)} run ({model_class}) without an SDF "
-                       "field (a NeRF's density is not a signed distance); hnf reads nerfstudio / sdfstudio SDF "
-                       "models (neus-facto, bakedangelo, monosdf, volsdf, neuralangelo, ...)")
-    field_class = str(field.get("__class__", "SDFFieldConfig")).split(".")[-1]
-    if field_class != "SDFFieldConfig":
-        raise HnfError(f"{what}: the SDF field is a {field_class}, which hnf does not know (it reads SDFFieldConfig)")
+        raise HnfError(f"{what} is {_run_description(config, model)}, without an SDF field (a NeRF's density is not "
+                       "a signed distance); hnf reads nerfstudio / sdfstudio SDF models (neus-facto, bakedangelo, "
+                       "monosdf, volsdf, neuralangelo, ...)")
+    _check_field_class(field, what)
+    root_class = config.get("__class__")
     sdfstudio = "hash_features_per_level" in field or "position_encoding_max_degree" in field \
-        or str(config.get("__class__", "")).endswith("base_config.Config")
-    encoding = field.get("encoding_type", "hash")
-    if encoding != "hash":
-        raise HnfError(f"{what}: the SDF field's encoding_type is {encoding!r}; hnf reads the hash (tiny-cuda-nn "
-                       "grid) encoding")
-    if field.get("off_axis"):
+        or (isinstance(root_class, str) and root_class.endswith("base_config.Config"))
+    read = read_settings(field, SDFSTUDIO_SETTINGS if sdfstudio else NERFSTUDIO_SETTINGS,
+                         f"{what}: the SDF field's settings", SETTINGS_FIX)
+    if read["encoding_type"] != "hash":
+        raise HnfError(f"{what}: the SDF field's encoding_type is {short(read['encoding_type'])}; hnf reads the "
+                       "hash (tiny-cuda-nn grid) encoding")
+    if read["off_axis"]:
         raise HnfError(f"{what}: the SDF field uses off_axis positional encoding, which hnf does not read")
-
-    def get(key: str, default: Any) -> Any:
-        return field.get(key, default)
-
+    contraction = read_settings(model, SDFSTUDIO_MODEL_SETTINGS, f"{what}: the model's settings",
+                                SETTINGS_FIX)["contraction"] if sdfstudio else "inf"
     values = {
         "flavour": "sdfstudio" if sdfstudio else "nerfstudio",
-        "num_layers": get("num_layers", 8), "hidden_dim": get("hidden_dim", 256),
-        "geo_feat_dim": get("geo_feat_dim", 256), "use_grid_feature": bool(get("use_grid_feature", not sdfstudio)),
-        "grid_type": "Hash" if (sdfstudio or get("use_hash", True)) else "Dense",
-        "num_levels": get("num_levels", 16), "log2_hashmap_size": get("log2_hashmap_size", 19),
-        "base_res": get("base_res", 16), "max_res": get("max_res", 2048),
-        "features_per_level": get("hash_features_per_level" if sdfstudio else "features_per_level", 2),
-        "smoothstep": bool(get("hash_smoothstep" if sdfstudio else "smoothstep", True)),
-        "pe_frequencies": get("position_encoding_max_degree", 6) if sdfstudio else 6,
-        "use_position_encoding": bool(get("use_position_encoding", True)),
-        "weight_norm": bool(get("weight_norm", True)),
-        "contraction": {"inf": "inf", "l2": "l2", "none": "none"}.get(
-            str(model.get("scene_contraction_norm", "inf")), "inf") if sdfstudio else "inf",
+        **{key: read[key] for key in ("num_layers", "hidden_dim", "geo_feat_dim", "use_grid_feature", "num_levels",
+                                      "log2_hashmap_size", "base_res", "max_res", "features_per_level", "smoothstep",
+                                      "use_position_encoding", "weight_norm")},
+        "grid_type": "Hash" if (sdfstudio or read["use_hash"]) else "Dense",
+        "pe_frequencies": read["pe_frequencies"] if sdfstudio else 6,
+        "contraction": contraction,
     }
     try:
         settings = NerfstudioSdfConfig(**values).validated()
-    except (HnfUsageError, TypeError) as exc:
+    except HnfUsageError as exc:
         raise HnfError(f"{what}: the SDF field's settings are not usable ({exc})") from None
-    summary = {"method": config.get("method_name"), "model": model_class, "flavour": values["flavour"]}
+    method, model_class = config.get("method_name"), model.get("__class__")
+    summary = {"method": method[:200] if isinstance(method, str) else None,
+               "model": model_class.split(".")[-1][:200] if isinstance(model_class, str) else "?",
+               "flavour": values["flavour"]}
     return settings, summary
 
 
@@ -206,6 +238,7 @@ def checkpoint_of(config_path: Path, config: dict[str, Any], step: int | None) -
 
 def _field_weights(path: Path, budget: int) -> dict[str, torch.Tensor]:
     fix = "pass a checkpoint nerfstudio's trainer wrote"
+    check_regular_file(path, "nerfstudio checkpoint")
     check_torch_archive(path, budget, "nerfstudio checkpoint", fix)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
@@ -225,21 +258,34 @@ def _field_weights(path: Path, budget: int) -> dict[str, torch.Tensor]:
     return weights
 
 
+DATAPARSER_SCALE = (Setting("scale", float, low=1e-6, high=1e6),)
+"""``scale`` of ``dataparser_transforms.json`` (nerfstudio's ``scale_factor``, near 1)."""
+MAX_DATAPARSER_ENTRY = 1e8
+"""Largest magnitude of a transform entry (a rotation's are at most 1; the translation is in the
+data's units)."""
+
+
 def dataparser_frame(run: Path) -> tuple[tuple[float, ...], list[float], float] | None:
     """(rotation R row-major, centre -R^T t, scale s) of ``dataparser_transforms.json``
     (``x_scene = s (R x + t)``), or None without the file or for the identity."""
     path = run / "dataparser_transforms.json"
-    if not path.is_file():
+    if not path.exists():
         return None
-    data = parse_json(path.read_bytes()[: 2**20], f"{path}", fix="re-run nerfstudio's dataparser or delete it")
-    transform, scale = (data.get("transform"), data.get("scale")) if isinstance(data, dict) else (None, None)
-    try:
-        matrix = torch.tensor(transform, dtype=torch.float64)
-        scale = float(scale)
-    except (TypeError, ValueError, RuntimeError):
-        raise HnfError(f"{path} has no 3x4 transform and scale") from None
-    if matrix.shape != (3, 4) or not bool(torch.isfinite(matrix).all()) or not (scale > 0 and math.isfinite(scale)):
-        raise HnfError(f"{path}: the transform must be 3x4 finite numbers and the scale positive")
+    fix = "re-run nerfstudio's dataparser or delete it"
+    if check_regular_file(path, "dataparser transforms") > 2**20:
+        raise HnfError(f"{path} is larger than 1 MB, far larger than nerfstudio writes; {fix}")
+    data = parse_json(path.read_bytes(), f"{path}", fix=fix)
+    if not isinstance(data, dict):
+        raise HnfError(f"{path}: must be a mapping with a 3x4 transform and a scale, got {short(data)}; {fix}")
+    scale = read_settings(data, DATAPARSER_SCALE, str(path), fix)["scale"]
+    transform = data.get("transform")
+    if not isinstance(transform, list) or len(transform) != 3 or \
+            not all(isinstance(row, list) and len(row) == 4 for row in transform):
+        raise HnfError(f"{path}: transform must be 3 rows of 4 numbers, got {short(transform)}; {fix}")
+    entries = {f"transform[{i}][{j}]": value for i, row in enumerate(transform) for j, value in enumerate(row)}
+    checked = read_settings(entries, [Setting(key, float, low=-MAX_DATAPARSER_ENTRY, high=MAX_DATAPARSER_ENTRY)
+                                      for key in entries], str(path), fix)  # strict finite numbers, bounded
+    matrix = torch.tensor(list(checked.values()), dtype=torch.float64).reshape(3, 4)
     rotation, translation = matrix[:, :3], matrix[:, 3]
     if not torch.allclose(rotation @ rotation.T, torch.eye(3, dtype=torch.float64), atol=1e-5):
         raise HnfError(f"{path}: the transform's 3x3 part is not a rotation; hnf reads rigid transforms")

@@ -29,7 +29,7 @@ import torch
 
 from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint, file_sha256, load_checkpoint
-from hnf_cli.io.limits import check_torch_archive, memory_budget_bytes
+from hnf_cli.io.limits import check_regular_file, check_torch_archive, memory_budget_bytes
 
 FORMATS = ("hnf", "instant-ngp", "tcnn-state", "hnf-derivatives", "torch.export", "torchscript", "nerfstudio",
            "python")
@@ -97,6 +97,7 @@ def detect_format(path: Path) -> str:
     layout = find_layout(path)
     if layout is not None:
         return layout.format
+    check_regular_file(path, "field file")  # before opening: a FIFO would block, a device read forever
     with open(path, "rb") as handle:
         head = handle.read(4)
     if snapshot_kind(head) is not None:
@@ -143,6 +144,8 @@ def load_source(path: str | Path | None, device: str | torch.device = "cpu", *,
     if path is None:
         raise HnfUsageError("no field given: pass a checkpoint or field file, or --field MODULE:FUNCTION")
     path = Path(path)
+    if path.exists() and not path.is_dir():
+        check_regular_file(path, "field file")  # before any reader below opens it: a FIFO would block
     from hnf_cli.interop.runs import find_layout, layout_of, unrecognised_folder
 
     layout = find_layout(path)
@@ -204,9 +207,9 @@ def load_field(path: str | Path, device: str | torch.device = "cpu", **source: A
 def _read(fmt: str, path: Path, data: Any, options: SourceOptions, max_memory_mb: float | None) -> Checkpoint:
     from hnf_cli.interop import exported, instant_ngp, runs, torch_state
 
-    if options.config is not None and fmt not in ("tcnn-state", "hnf-derivatives"):
-        raise HnfUsageError(f"--config applies to tiny-cuda-nn module states; {path} is {fmt} and carries its "
-                            "own architecture")
+    if options.config is not None and fmt not in ("tcnn-state", "hnf-derivatives", "neus"):
+        raise HnfUsageError(f"--config applies to tiny-cuda-nn module states (and NeuS runs' .conf); {path} is "
+                            f"{fmt} and carries its own architecture")
     layout = runs.layout_of(fmt)
     if layout is not None:
         return layout.read(path, options, max_memory_mb)

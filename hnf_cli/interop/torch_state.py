@@ -36,6 +36,7 @@ from hnf_cli.interop.tcnn_config import (
     unpack_network,
     unpack_params,
 )
+from hnf_cli.io.limits import check_regular_file
 from hnf_cli.io.safe_json import parse_json
 
 AUTHORS_ENCODING = {"otype": "HashGrid", "type": "Hash", "n_levels": 16, "n_features_per_level": 2,
@@ -53,10 +54,11 @@ def read_json_config(path: Path | None, what: str) -> dict[str, Any] | None:
     if path is None:
         return None
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise HnfUsageError(f"--config {path} does not exist; pass the tiny-cuda-nn JSON config of {what}")
-    if path.stat().st_size > MAX_CONFIG_BYTES:
-        raise HnfError(f"--config {path} is {path.stat().st_size} bytes, far larger than a tiny-cuda-nn config; pass "
+    size = check_regular_file(path, "--config")  # a folder, device or FIFO is refused unopened
+    if size > MAX_CONFIG_BYTES:
+        raise HnfError(f"--config {path} is {size} bytes, far larger than a tiny-cuda-nn config; pass "
                        "the JSON config the field was trained with")
     data = parse_json(path.read_bytes(), f"--config {path}", fix="pass the tiny-cuda-nn JSON config")
     if not isinstance(data, dict):

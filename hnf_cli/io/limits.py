@@ -14,21 +14,26 @@ that default (for a shared machine or a container whose limit the OS does not re
 Torch archives (``torch.save`` zip files) are only read when every member is stored
 uncompressed, as ``torch.save`` writes them: a compressed member could inflate a small
 file into gigabytes (a decompression bomb), and the uncompressed sizes of stored
-members are bounded by the file's own size.
+members are bounded by the file's own size. Their pickles are scanned first
+(:func:`check_pickle_expansion`): a pickle that shares one object many times (the memo) can
+describe an object too large to hash or walk, which ``torch.load(weights_only=True)`` would
+build all the same.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import pickletools
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
 from hnf_cli.errors import HnfError, HnfUsageError
 
-__all__ = ["DEFAULT_BUDGET_CAP_MB", "DEFAULT_BUDGET_FRACTION", "MAX_PICKLE_BYTES", "check_allocation",
-           "check_regular_file", "check_torch_archive", "memory_budget_bytes", "physical_memory_bytes"]
+__all__ = ["DEFAULT_BUDGET_CAP_MB", "DEFAULT_BUDGET_FRACTION", "MAX_PICKLE_BYTES", "MAX_PICKLE_EXPANSION",
+           "check_allocation", "check_pickle_expansion", "check_regular_file", "check_torch_archive",
+           "memory_budget_bytes", "physical_memory_bytes"]
 
 DEFAULT_BUDGET_FRACTION = 0.5
 """Share of physical memory one hnf process may allocate for what a file declares."""
@@ -36,6 +41,11 @@ DEFAULT_BUDGET_CAP_MB = 16384.0
 """Upper bound of the default budget, in MB (2^20 bytes)."""
 MAX_PICKLE_BYTES = 64 * 2**20
 """Largest ``data.pkl`` member accepted in a torch archive (hnf's are a few kB)."""
+MAX_PICKLE_EXPANSION = 10**7
+"""Largest expanded size (objects counted once per reference, see :func:`check_pickle_expansion`)
+of one object a torch pickle may build: a real checkpoint's is at most a few times the number of
+its opcodes (a 64 MiB pickle of plain data stays near that), a shared-tuple bomb's doubles per
+memo level."""
 BUDGET_ENV = "HNF_MAX_MEMORY_MB"
 
 
@@ -176,6 +186,122 @@ def check_torch_archive(path: str | Path, budget_bytes: int, what: str, fix: str
         raise HnfError(f"{what} {path} declares {_size(total)} of content in a {_size(on_disk)} file "
                        f"(corrupt or crafted); {fix}")
     check_allocation(f"{what} {path}", total + inflated, budget_bytes, fix)
+    pickles = [m for m in members if m.filename.endswith(".pkl") and m.compress_type == zipfile.ZIP_STORED]
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for member in pickles:
+                check_pickle_expansion(archive.read(member), f"{what} {path} ({member.filename})", fix)
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        raise HnfError(f"{what} {path} is unreadable ({exc}); {fix}") from None
+
+
+_EXTENDS = frozenset(("APPEND", "APPENDS", "SETITEM", "SETITEMS", "ADDITEMS", "BUILD", "READONLY_BUFFER"))
+"""Opcodes that add to the object below their arguments (it keeps its identity: no new part)."""
+
+
+def _opcode_table() -> dict[int, tuple[str, int, str, int, bool, int]]:
+    """Per opcode byte: (name, argument length rule, memo role, items popped below a mark or in
+    all, pops to a mark, items pushed), from :mod:`pickletools`' descriptions."""
+    table = {}
+    for op in pickletools.opcodes:
+        before = op.stack_before
+        mark = pickletools.markobject in before
+        fixed = before.index(pickletools.markobject) if mark else len(before)
+        role = ("put" if op.name in ("PUT", "BINPUT", "LONG_BINPUT", "MEMOIZE") else
+                "get" if op.name in ("GET", "BINGET", "LONG_BINGET") else
+                "mark" if op.name == "MARK" else "stop" if op.name == "STOP" else
+                "dup" if op.name == "DUP" else "extend" if op.name in _EXTENDS else "build")
+        rule = 0 if op.arg is None else op.arg.n
+        if op.arg is not None and op.arg.name == "stringnl_noescape_pair":
+            rule = -10  # two lines (GLOBAL, INST)
+        table[op.code.encode("latin-1")[0]] = (op.name, rule, role, fixed, mark, len(op.stack_after))
+    return table
+
+
+_OPCODES = _opcode_table()
+_LENGTH_BYTES = {pickletools.TAKEN_FROM_ARGUMENT1: (1, False), pickletools.TAKEN_FROM_ARGUMENT4: (4, True),
+                 pickletools.TAKEN_FROM_ARGUMENT4U: (4, False), pickletools.TAKEN_FROM_ARGUMENT8U: (8, False)}
+
+
+def check_pickle_expansion(data: bytes, what: str, fix: str, limit: int = MAX_PICKLE_EXPANSION) -> int:
+    """The largest expanded size of an object the pickle ``data`` builds; :class:`HnfError` past ``limit``.
+
+    Nothing is unpickled: the opcodes (as :mod:`pickletools` describes them) are run on a
+    stack of sizes. A value pushed counts 1; an opcode that builds from stack items
+    (``TUPLE*``, ``LIST``, ``DICT``, ``REDUCE``, ``NEWOBJ`` ...) gives 1 + the sum of their
+    sizes, one that adds to an object (``SETITEM(S)``, ``APPEND(S)``, ``BUILD``) adds their
+    sizes to it; the memo keeps the size of what was put, so a shared object counts once per
+    reference. ``(t, t)`` nested 64 times is 2^64 parts to hash or compare though the pickle
+    is 1 kB; a tree of plain data is at most about its opcode count. One pass, linear in the
+    pickle's length (a damaged or truncated pickle is refused).
+
+    >>> check_pickle_expansion(b"\\x80\\x02]q\\x00(K\\x01K\\x02e.", "x", "fix")
+    3
+    """
+    stack: list[int] = []
+    marks: list[int] = []
+    memo: dict[int, int] = {}
+    largest, pos, end = 0, 0, len(data)
+    view = memoryview(data)
+    try:
+        while True:
+            if pos >= end:
+                raise ValueError("the pickle ends before its STOP opcode")
+            entry = _OPCODES.get(data[pos])
+            if entry is None:
+                raise ValueError(f"unknown opcode {data[pos]:#04x} at byte {pos}")
+            name, rule, role, fixed, mark, pushed = entry
+            pos += 1
+            key = pos
+            if rule > 0:
+                pos += rule
+            elif rule == pickletools.UP_TO_NEWLINE or rule == -10:
+                for _ in range(2 if rule == -10 else 1):
+                    newline = data.find(b"\n", pos)
+                    if newline < 0:
+                        raise ValueError(f"{name} at byte {key - 1} has no end of line")
+                    pos = newline + 1
+            elif rule < 0:
+                width, signed = _LENGTH_BYTES[rule]
+                length = int.from_bytes(view[pos:pos + width], "little", signed=signed)
+                if length < 0:
+                    raise ValueError(f"{name} at byte {key - 1} declares a negative length")
+                pos += width + length
+            if pos > end:
+                raise ValueError(f"the pickle is truncated in {name} at byte {key - 1}")
+            if role == "build" or role == "extend":
+                popped = 0
+                if mark:
+                    start = marks.pop()
+                    popped = sum(stack[start:])
+                    del stack[start:]
+                for _ in range(fixed):
+                    popped += stack.pop()
+                size = popped if role == "extend" else 1 + popped
+                if size > limit:
+                    raise HnfError(f"{what}: its pickle builds an object of more than {limit:,} parts from shared "
+                                   f"references (a crafted file that would hang the loader), so it was not loaded; "
+                                   f"{fix}")
+                largest = max(largest, size)
+                if pushed:
+                    stack += [size] * pushed
+            elif role == "put" or role == "get":
+                index = (len(memo) if name == "MEMOIZE" else int(bytes(view[key:pos - 1])) if rule < 0
+                         else int.from_bytes(view[key:pos], "little"))
+                if role == "put":
+                    memo[index] = stack[-1]
+                else:
+                    stack.append(memo.get(index, 1))
+            elif role == "mark":
+                marks.append(len(stack))
+            elif role == "dup":
+                stack.append(stack[-1])
+            else:  # STOP
+                return largest
+    except (ValueError, IndexError) as exc:  # truncated, unknown opcode, stack underflow
+        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise HnfError(f"{what}: its pickle is damaged, not a whole pickle ({reason}), so it was not loaded; "
+                       f"{fix}") from None
 
 
 def _size(nbytes: float) -> str:

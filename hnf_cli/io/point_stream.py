@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 
 from hnf_cli.errors import HnfError, HnfFileNotFoundError
-from hnf_cli.io.points import HDF5_EXTENSIONS, NPY_EXTENSIONS, read_points
+from hnf_cli.io.limits import check_regular_file
+from hnf_cli.io.points import HDF5_EXTENSIONS, NPY_EXTENSIONS, NUMERIC_KINDS, hdf5_dataset, npy_header, read_points
 
 __all__ = ["STREAMED_EXTENSIONS", "ZARR_EXTENSIONS", "PointSource", "is_streamed", "open_points", "read_zarr"]
 
@@ -101,20 +102,8 @@ class ArraySource(PointSource):
 
 class _NpySource(PointSource):
     def __init__(self, path: Path, dim: int) -> None:
-        try:
-            with open(path, "rb") as handle:
-                version = np.lib.format.read_magic(handle)
-                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                               else np.lib.format.read_array_header_2_0)
-                shape, fortran, dtype = read_header(handle)
-                self.offset = handle.tell()
-        except (OSError, ValueError, EOFError) as exc:
-            raise HnfError(f"cannot read points from {path}: not a numeric .npy array file ({_reason(exc)}); "
-                           "save the points as a float array of shape (N, 3) with numpy.save") from exc
-        if dtype.hasobject or dtype.names is not None or not (np.issubdtype(dtype, np.number)
-                                                              or dtype == np.bool_):
-            raise HnfError(f"cannot read points from {path}: not a numeric .npy array file (dtype {dtype}); "
-                           "save the points as a float array of shape (N, 3) with numpy.save")
+        # dtype (float / integer only) and declared size against the file, from the header alone
+        shape, fortran, dtype, self.offset = npy_header(path, f"points file {path}")
         _check_shape(path, tuple(shape), dim)
         if fortran:
             raise HnfError(f"{path}: a Fortran-ordered .npy cannot be streamed; save it with "
@@ -182,6 +171,7 @@ def open_points(path: str | Path, *, dim: int = 3) -> PointSource:
         return _ZarrSource(path, dim)
     if path.is_dir():
         raise HnfError(f"points path {path} is a folder; pass a points file")
+    check_regular_file(path, "points file")  # a device or FIFO is refused unopened
     if suffix in NPY_EXTENSIONS:
         return _NpySource(path, dim)
     return _Hdf5Source(path, dim)
@@ -193,6 +183,8 @@ def declared_rows(path: str | Path) -> int | None:
     if not is_streamed(path):
         return None
     try:
+        if Path(path).suffix.lower() not in ZARR_EXTENSIONS:
+            check_regular_file(path, "points file")  # _declared_dim opens it: a FIFO would block
         with open_points(path, dim=_declared_dim(Path(path))) as src:
             return src.n
     except Exception:  # noqa: BLE001 - any problem is reported by the reader proper
@@ -202,10 +194,7 @@ def declared_rows(path: str | Path) -> int | None:
 def _declared_dim(path: Path) -> int:
     suffix = path.suffix.lower()
     if suffix in NPY_EXTENSIONS:
-        with open(path, "rb") as handle:
-            version = np.lib.format.read_magic(handle)
-            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            shape = read(handle)[0]
+        shape = npy_header(path, f"points file {path}")[0]
     elif suffix in ZARR_EXTENSIONS:
         shape = tuple(_zarr_points(path).shape)
     else:
@@ -239,17 +228,20 @@ def _check_shape(path: Path, shape: tuple[int, ...], dim: int) -> None:
 
 
 def _hdf5_points(f: Any, path: Path) -> Any:
+    """The points dataset of an open HDF5 file (``points``, else its only 2D dataset), checked by
+    :func:`~hnf_cli.io.points.hdf5_dataset` (a hard link to numeric data stored in the file)."""
     import h5py
 
-    if "points" in f and isinstance(f["points"], h5py.Dataset):
-        return f["points"]
+    dataset = hdf5_dataset(f, "points", f"points file {path}")
+    if dataset is not None:
+        return dataset
     found: list[str] = []
     f.visititems(lambda name, obj: found.append(name) if isinstance(obj, h5py.Dataset) and obj.ndim == 2 else None)
     if len(found) != 1:
         listing = ", ".join(f"{n} {f[n].shape}" for n in found) or "none"
         raise HnfError(f"{path}: no dataset named 'points' and {len(found)} 2D datasets ({listing}); store the "
                        "points as dataset 'points'")
-    return f[found[0]]
+    return hdf5_dataset(f, found[0], f"points file {path}")
 
 
 def _zarr_points(path: Path) -> Any:
@@ -272,8 +264,7 @@ def _zarr_points(path: Path) -> Any:
 
 def _as_float(arr: np.ndarray, source: str) -> np.ndarray:
     arr = np.asarray(arr)
-    if arr.dtype.names is not None or not (np.issubdtype(arr.dtype, np.floating)
-                                           or np.issubdtype(arr.dtype, np.integer) or arr.dtype == np.bool_):
+    if arr.dtype.names is not None or arr.dtype.kind not in NUMERIC_KINDS:
         raise HnfError(f"{source}: points must be numbers, found dtype {arr.dtype}")
     return arr.astype(np.float64, copy=False)
 

@@ -33,13 +33,17 @@ from typing import TextIO
 import numpy as np
 
 from hnf_cli.errors import HnfError, HnfFileNotFoundError, HnfUsageError
-from hnf_cli.io.limits import check_allocation, memory_budget_bytes
+from hnf_cli.io.limits import check_allocation, check_regular_file, memory_budget_bytes
 
 __all__ = [
     "MESH_EXTENSIONS",
     "SUPPORTED_EXTENSIONS",
     "TEXT_EXTENSIONS",
+    "NUMERIC_KINDS",
     "check_in_domain",
+    "check_numeric_dtype",
+    "hdf5_dataset",
+    "npy_header",
     "parse_points_text",
     "read_points",
 ]
@@ -90,6 +94,7 @@ def read_points(path: str | Path, *, dim: int = 3) -> np.ndarray:
         raise HnfFileNotFoundError(f"points file {path} does not exist; check the path")
     if path.is_dir():
         raise HnfError(f"points path {path} is a folder; pass a points file")
+    check_regular_file(path, "points file")  # a device or FIFO is refused unopened
     if suffix not in SUPPORTED_EXTENSIONS:
         raise HnfUsageError(
             f"cannot read points from {path}: unknown extension {suffix or '(none)'!r}; "
@@ -226,14 +231,22 @@ def _read_mesh_vertices(path: Path, dim: int) -> np.ndarray:
         import trimesh
     except ImportError as exc:  # pragma: no cover - trimesh is a dependency
         raise HnfError("reading mesh files needs trimesh; pip install trimesh") from exc
+    if path.suffix.lower() == ".ply":
+        from hnf_cli.io.ply_header import check_ply_file
+
+        check_ply_file(path, "points file")  # its declared counts against its size, before trimesh allocates
     merge = path.suffix.lower() == ".stl"
     try:
-        loaded = trimesh.load(str(path), process=merge)
+        from hnf_cli.geometry.mesh import load_trimesh
+
+        loaded = load_trimesh(path, "points file", process=merge)  # opens no mtllib / texture / buffer file
     except ImportError as exc:  # trimesh guesses the encoding of non-UTF-8 text
         raise HnfError(
             f"cannot read points from {path}: the file is not UTF-8 text (binary or "
             f"another encoding); check that it really is a {path.suffix} file"
         ) from exc
+    except HnfError:
+        raise
     except Exception as exc:  # trimesh raises many kinds on bad files
         raise HnfError(f"cannot read points from {path}: {_reason(exc)}") from exc
     if isinstance(loaded, trimesh.Scene):
@@ -246,23 +259,82 @@ def _read_mesh_vertices(path: Path, dim: int) -> np.ndarray:
     return vertices.reshape(-1, 3) if vertices.size == 0 else vertices
 
 
-def _check_declared_size(path: Path, shape: tuple[int, ...]) -> None:
-    """Refuse a point file whose declared array would not fit the memory budget as float64."""
-    check_allocation(f"points file {path} (declared shape {shape})", 8 * math.prod(shape), memory_budget_bytes(),
-                     "use fewer points per file, or raise the budget with HNF_MAX_MEMORY_MB")
+NUMERIC_KINDS = "fiu"
+"""numpy dtype kinds a points, normals or reference array may have (float, signed, unsigned)."""
 
 
-def _read_npy(path: Path) -> np.ndarray:
+def check_numeric_dtype(dtype: np.dtype, what: str) -> None:
+    """Refuse (one line naming ``what``) a dtype that is not a plain float or integer, from a
+    header before any data is read: a ``|V1000000000``, ``S100000000`` or object array is
+    neither points nor cheap to read."""
+    dtype = np.dtype(dtype)
+    if dtype.names is not None or dtype.subdtype is not None or dtype.kind not in NUMERIC_KINDS:
+        shown = str(dtype)
+        raise HnfError(f"{what}: its dtype is {shown[:40] + '...' if len(shown) > 40 else shown}, not float or "
+                       "integer numbers; store float32/float64 arrays")
+
+
+def npy_header(path: Path, what: str) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+    """(shape, fortran order, dtype, data offset in bytes) of a ``.npy`` file, from its header alone,
+    checked: a numeric dtype (:func:`check_numeric_dtype`) and data that fits the file
+    (prod(shape) * itemsize <= file size - offset); else :class:`HnfError` naming ``what``."""
     try:
-        # the header alone first: its shape is checked before the data is read
         with open(path, "rb") as handle:
             version = np.lib.format.read_magic(handle)
             read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                            else np.lib.format.read_array_header_2_0)
-            shape = read_header(handle)[0]
-    except (OSError, ValueError, EOFError):
-        shape = ()  # np.load below reports what is wrong with the file
-    _check_declared_size(path, tuple(shape))
+            shape, fortran, dtype = read_header(handle)
+            offset = handle.tell()
+    except (OSError, ValueError, EOFError, TypeError) as exc:
+        raise HnfError(f"cannot read {what}: not a numeric .npy array file ({_reason(exc).split('.')[0][:120]}); "
+                       "save the points as a float array of shape (N, 3) with numpy.save") from None
+    shape = tuple(int(n) for n in shape)
+    check_numeric_dtype(dtype, what)
+    need, have = math.prod(shape) * dtype.itemsize, path.stat().st_size - offset
+    if need > have:
+        raise HnfError(f"{what}: its .npy header declares shape {shape} of {dtype} ({need:,} bytes) but the file "
+                       f"holds {max(have, 0):,} after the header (truncated, corrupt or crafted)")
+    return shape, bool(fortran), dtype, offset
+
+
+def hdf5_dataset(f: object, name: str, what: str) -> object | None:
+    """The dataset ``name`` of the open h5py file ``f``, or None when there is no such link.
+
+    Only a plain dataset stored in the file is read: the link must be a hard link (an
+    ExternalLink or SoftLink may name a FIFO, a device or another file), and a dataset with
+    external raw storage or a virtual one (whose data lies in other files) is refused, as is a
+    non-numeric dtype (:func:`check_numeric_dtype`) — each one line naming ``what``.
+    """
+    import h5py
+
+    link = f.get(name, getlink=True)  # the link itself: an external or soft one is not followed
+    if link is None:
+        return None
+    if not isinstance(link, h5py.HardLink):
+        raise HnfError(f"{what}: '{name}' is an HDF5 {type(link).__name__} to data elsewhere; hnf reads only "
+                       "datasets stored in the file itself")
+    dataset = f[name]
+    if not isinstance(dataset, h5py.Dataset):
+        raise HnfError(f"{what}: '{name}' is a {type(dataset).__name__}, not a dataset")
+    if dataset.is_virtual or dataset.external:
+        raise HnfError(f"{what}: dataset '{name}' keeps its data in other files "
+                       f"({'virtual' if dataset.is_virtual else 'external storage'}); hnf reads only data stored in "
+                       "the file itself")
+    check_numeric_dtype(dataset.dtype, f"{what} dataset '{name}'")
+    return dataset
+
+
+def _check_declared_size(path: Path, shape: tuple[int, ...], itemsize: int = 8) -> None:
+    """Refuse a point file whose declared array (``itemsize`` bytes per value as stored, then
+    float64) would not fit the memory budget."""
+    check_allocation(f"points file {path} (declared shape {shape})", max(itemsize, 8) * math.prod(shape),
+                     memory_budget_bytes(), "use fewer points per file, or raise the budget with HNF_MAX_MEMORY_MB")
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    # the header alone first: its dtype, shape and size are checked before the data is read
+    shape, _, dtype, _ = npy_header(path, f"points file {path}")
+    _check_declared_size(path, shape, dtype.itemsize)
     try:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
@@ -280,13 +352,11 @@ def _read_hdf5(path: Path) -> np.ndarray:
         raise HnfError("reading .h5 files needs h5py; pip install h5py") from exc
     try:
         with h5py.File(path, "r") as f:
-            if "points" in f and isinstance(f["points"], h5py.Dataset):
-                _check_declared_size(path, f["points"].shape)
-                arr = f["points"][()]
-            else:
+            dataset = hdf5_dataset(f, "points", f"points file {path}")
+            if dataset is None:
                 found: list[tuple[str, tuple[int, ...]]] = []
 
-                def visit(name: str, obj: object) -> None:
+                def visit(name: str, obj: object) -> None:  # visititems follows hard links only
                     if isinstance(obj, h5py.Dataset) and obj.ndim == 2:
                         found.append((name, obj.shape))
 
@@ -297,8 +367,9 @@ def _read_hdf5(path: Path) -> np.ndarray:
                         f"{path}: no dataset named 'points' and {len(found)} 2D "
                         f"datasets ({listing}); store the points as dataset 'points'"
                     )
-                _check_declared_size(path, found[0][1])
-                arr = f[found[0][0]][()]
+                dataset = hdf5_dataset(f, found[0][0], f"points file {path}")
+            _check_declared_size(path, dataset.shape, dataset.dtype.itemsize)
+            arr = dataset[()]
     except HnfError:
         raise
     except Exception as exc:  # h5py raises OSError, KeyError, ...
@@ -308,9 +379,7 @@ def _read_hdf5(path: Path) -> np.ndarray:
 
 def _as_float(arr: np.ndarray, source: str) -> np.ndarray:
     arr = np.asarray(arr)
-    if arr.dtype.names is not None or not (
-        np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer) or arr.dtype == np.bool_
-    ):
+    if arr.dtype.names is not None or arr.dtype.kind not in NUMERIC_KINDS:
         raise HnfError(f"{source}: points must be numbers, found dtype {arr.dtype}")
     return arr.astype(np.float64, copy=False)
 

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from hnf_cli.errors import HnfError
-from hnf_cli.io.limits import check_torch_archive, memory_budget_bytes
+from hnf_cli.io.limits import check_regular_file, check_torch_archive, memory_budget_bytes
 
 __all__ = ["RESUME_FORMAT", "RESUME_VERSION", "check_resumed_weights", "load_resume_state", "remove_resume_state",
            "resume_path", "save_resume_state"]
@@ -73,6 +73,7 @@ def load_resume_state(path: str | Path, job: str, settings: dict[str, Any]) -> d
     path = Path(path)
     if not path.exists():
         return None
+    check_regular_file(path, "resume state")  # a FIFO or device left at that name is refused unopened
     check_torch_archive(path, memory_budget_bytes(), "resume state", "delete it to start over")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
