@@ -71,14 +71,16 @@ def check_options(opts: OperatorOptions, *, quantity: str | None = None) -> None
         raise HnfUsageError(f"unknown method {opts.method!r}; choose one of {', '.join(sorted(methods))}")
     if quantity is not None and quantity not in CURVATURE_QUANTITIES:
         raise HnfUsageError(f"unknown quantity {quantity!r}; choose one of {', '.join(CURVATURE_QUANTITIES)}")
-    check_length("--sigma", opts.sigma)
+    if opts.sigma is not None:  # None: the default on the field (methods.with_default_lengths)
+        check_length("--sigma", opts.sigma)
     if opts.sigma_mode not in ("fixed", "auto", "adaptive"):
         raise HnfUsageError(f"--sigma mode must be a number, auto or adaptive, got {opts.sigma_mode!r}")
     if opts.sigma_mode == "adaptive" and opts.method != "polyfit":
         raise HnfUsageError(f"--sigma adaptive needs --method polyfit, got {opts.method}")
     if opts.reference is not None and opts.sigma_mode != "auto":
         raise HnfUsageError("--reference chooses sigma: give it with --sigma auto")
-    check_length("--h", opts.h)
+    if opts.h is not None:
+        check_length("--h", opts.h)
     if opts.sampler is not None:
         check_sampler(opts.sampler)  # also when the method ignores it: a typo must not pass silently
     check_degree(opts.degree)
@@ -97,10 +99,12 @@ def field_values(field: torch.nn.Module, points: torch.Tensor, chunk: int = 2**1
 
 
 def _fit_with_uncertainty(field: torch.nn.Module, points: torch.Tensor, opts: OperatorOptions, degree: int,
-                          sigma: torch.Tensor | None, progress: Progress | None, first_index: int = 0) -> Any:
+                          sigma: torch.Tensor | None, progress: Progress | None, first_index: int = 0,
+                          curvature: bool = False) -> Any:
     from hnf_cli.operators.polyfit_stats import polyfit_with_uncertainty
 
-    return polyfit_with_uncertainty(field, points, sigma=opts.sigma if sigma is None else sigma, k=opts.k,
+    fixed = opts.lengths(curvature=curvature)[0]  # opts.sigma, else (not resolved on a field) the fixed default
+    return polyfit_with_uncertainty(field, points, sigma=fixed if sigma is None else sigma, k=opts.k,
                                     sampler=opts.sampler, seed=opts.seed, degree=degree, chunk=opts.chunk,
                                     max_memory_mb=opts.max_memory_mb, progress=progress, first_index=first_index)
 
@@ -142,7 +146,7 @@ def compute_curvature(field: torch.nn.Module, points: torch.Tensor, quantity: st
     check_options(opts, quantity=quantity)
     extra: dict[str, torch.Tensor] = {}
     if opts.method == "polyfit":
-        fit = _fit_with_uncertainty(field, points, opts, 2, sigma, progress, first_index)
+        fit = _fit_with_uncertainty(field, points, opts, 2, sigma, progress, first_index, curvature=True)
         grad = fit.gradient
         values = curvature_quantity(quantity, grad, fit.hessian)
         extra["normal_uncertainty_deg"] = fit.normal_uncertainty_deg

@@ -346,7 +346,7 @@ def test_bad_degree_points_and_field():
 def test_dispatcher_errors():
     q = points(4, 3)
     with pytest.raises(
-        HnfUsageError, match="unknown gradient method 'sobel'; choose one of: ad, fd, gad, polyfit, sfd"
+        HnfUsageError, match="unknown gradient method 'sobel'; choose one of: ad, fd, gad, native, polyfit, sfd"
     ):
         ops.gradient(smooth, q, "sobel")
     with pytest.raises(HnfUsageError, match="method 'polyfit' needs sigma"):
@@ -363,7 +363,7 @@ def test_dispatcher_errors():
         ops.curvature(smooth, q, "mean", "gad")
     with pytest.raises(HnfUsageError, match="method 'fd' needs h"):
         ops.curvature(smooth, q, "mean", "fd")
-    assert ops.GRADIENT_METHODS == {"ad", "fd", "gad", "sfd", "polyfit"}
+    assert ops.GRADIENT_METHODS == {"ad", "fd", "gad", "sfd", "polyfit", "native"}
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

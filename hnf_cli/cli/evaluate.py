@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from hnf_cli.cli.options import (
+    GAD_SIGMA_HELP,
     ChunkOpt,
     CompileOpt,
     ConfigOpt,
@@ -30,7 +31,7 @@ from hnf_cli.cli.options import (
     import_source,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
-from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, SWEPT_NORMAL_METHODS
+from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, SWEPT_NORMAL_METHODS, length_default_help
 
 POLYFIT, GAD, FD, SFD = (METHODS[name] for name in ("polyfit", "gad", "fd", "sfd"))
 SWEPT_HELP = (", ".join(f"{name} ({METHODS[name].parameter})" for name in SWEPT_NORMAL_METHODS)
@@ -49,13 +50,20 @@ def evaluate(
     curvature_methods: Annotated[str, typer.Option("--curvature-methods", help="Mean-curvature operators: "
                                                    + ", ".join(MESH_CURVATURE_METHODS) + " (empty for none).")]
     = ",".join(MESH_CURVATURE_METHODS),
-    sigma: Annotated[float, typer.Option("--sigma", help="polyfit sigma for normals.")] = POLYFIT.default,
-    gad_sigma: Annotated[float, typer.Option("--gad-sigma", help="GAD sigma.")] = GAD.default,
-    h: Annotated[float, typer.Option("--h", help="FD step for normals.")] = FD.default,
-    sfd_h: Annotated[float, typer.Option("--sfd-h", help="SFD step.")] = SFD.default,
-    curvature_sigma: Annotated[float, typer.Option("--curvature-sigma", help="polyfit sigma for curvature.")]
-    = POLYFIT.curvature_default,
-    curvature_h: Annotated[float, typer.Option("--curvature-h", help="FD step for curvature.")] = FD.curvature_default,
+    sigma: Annotated[Optional[float], typer.Option("--sigma", help="polyfit sigma for normals. "
+                                                   + length_default_help("polyfit"), show_default=False)] = None,
+    gad_sigma: Annotated[Optional[float], typer.Option("--gad-sigma", help=GAD_SIGMA_HELP + " "
+                                                       + length_default_help("gad"), show_default=False)] = None,
+    h: Annotated[Optional[float], typer.Option("--h", help="FD step for normals. " + length_default_help("fd"),
+                                               show_default=False)] = None,
+    sfd_h: Annotated[Optional[float], typer.Option("--sfd-h", help="SFD step. " + length_default_help("sfd"),
+                                                   show_default=False)] = None,
+    curvature_sigma: Annotated[Optional[float], typer.Option("--curvature-sigma", help="polyfit sigma for curvature. "
+                                                             + length_default_help("polyfit", curvature=True),
+                                                             show_default=False)] = None,
+    curvature_h: Annotated[Optional[float], typer.Option("--curvature-h", help="FD step for curvature. "
+                                                         + length_default_help("fd", curvature=True),
+                                                         show_default=False)] = None,
     k: KOpt = None,
     sampler: SamplerOpt = None,
     degree: Annotated[int, typer.Option("--degree", help="polyfit degree for normals.")] = 1,

@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from hnf_cli.cli.options import (
+    SAMPLER_CHOICES_HELP,
     CompileOpt,
     ConfigOpt,
     DeviceOpt,
@@ -21,7 +22,6 @@ from hnf_cli.cli.options import (
     QuietOpt,
     ReferenceOpt,
     ResumeOpt,
-    SamplerOpt,
     SaveEveryOpt,
     SeedOpt,
     StepOpt,
@@ -63,7 +63,7 @@ def finetune(
     = 0.0,
     lam: Annotated[Optional[float], typer.Option("--lambda", help="Weight of the gradient-matching term (the "
                                                  "paper: 1; default 3e-3, measured with --surface-weight, see "
-                                                 "docs/commands.md).")] = None,
+                                                 "docs/design-notes.md).")] = None,
     surface_weight: Annotated[Optional[float], typer.Option("--surface-weight", help="Extra weight of |F|^2 at "
                                                             "the pool's points on M's surface, which holds the "
                                                             "surface in place (0: the paper's loss; default 100).")]
@@ -77,7 +77,8 @@ def finetune(
     pool_size: Annotated[int, typer.Option("--pool-size", help="Points whose targets are computed once.")]
     = 2**18,
     k: Annotated[int, typer.Option("--k", help="Samples per target point.")] = 64,
-    sampler: SamplerOpt = "shared",
+    sampler: Annotated[str, typer.Option("--sampler", help="Sampler of the polynomial-fit targets: "
+                                         + SAMPLER_CHOICES_HELP)] = "shared",
     mesh: Annotated[Optional[Path], typer.Option("--mesh", help="Judge ensemble members by AD normal error "
                                                  "against this mesh (else by agreement with M's "
                                                  "polynomial-fit normals).")] = None,

@@ -35,9 +35,6 @@ from hnf_cli.cli.options import (
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
 from hnf_cli.errors import HnfUsageError
-from hnf_cli.methods import METHODS
-
-SIGMA_DEFAULT_TEXT = f"{METHODS['polyfit'].default:g}"
 
 
 @handle_errors
@@ -57,11 +54,11 @@ def mesh(
     color: Annotated[bool, typer.Option("--color/--no-color", help="Colour the vertices by curvature.")] = True,
     reference: Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh: Chamfer distance, F-score "
                                                       "and per-vertex normal errors in the report.")] = None,
-    sigma: SigmaChoiceOpt = SIGMA_DEFAULT_TEXT,
+    sigma: SigmaChoiceOpt = None,
     sigma_reference: Annotated[Optional[str], typer.Option("--reference", help="With --sigma auto: choose sigma "
                                                            "against the data the field was fitted to (a point cloud "
                                                            "or mesh, or `source`; see hnf normals --help).")] = None,
-    h: HOpt = METHODS["fd"].default,
+    h: HOpt = None,
     k: KOpt = None,
     sampler: SamplerOpt = None,
     chunk: ChunkOpt = None,

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from hnf_cli.errors import HnfUsageError
-from hnf_cli.methods import METHODS, method_help
+from hnf_cli.methods import METHODS, fit_default_help, length_default_help, method_help
 
 SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for every random choice (weights, samples).")]
 DeviceOpt = Annotated[str, typer.Option("--device", help="cpu, cuda or cuda:N.")]
@@ -20,11 +20,16 @@ MethodOpt = Annotated[str, typer.Option("--method", "-m", help=method_help(("pol
                                          + ".")]
 SigmaOpt = Annotated[float, typer.Option("--sigma", help="Std of the Gaussian samples (polyfit, gad), in the "
                                          "field's normalised [-1, 1]^3 frame.")]
-SigmaChoiceOpt = Annotated[str, typer.Option("--sigma", help="Std of the Gaussian samples (polyfit, gad), in "
+SigmaChoiceOpt = Annotated[Optional[str], typer.Option("--sigma", help="Std of the Gaussian samples (polyfit, gad), in "
                                                "the field's normalised [-1, 1]^3 frame: a number, auto (chosen "
                                                "from the field per target, cached) or adaptive (one per point, "
                                                "polyfit). auto is opt-in: on the eight shared meshes it was not "
-                                               "closer to the best sigma than the fixed default.")]
+                                               "closer to the best sigma than the fixed default. "
+                                               + length_default_help("polyfit") + " With -m gad: "
+                                               + length_default_help("gad"), show_default=False)]
+# GAD's own sigma in evaluate / render (METHODS["gad"].default); `hnf normals -m gad` takes --sigma instead
+GAD_SIGMA_HELP = ("GAD's sigma, normalised frame (GAD's own default; `hnf normals -m gad` takes its sigma from "
+                  "--sigma instead).")
 # the fixed default of --sigma where the option also takes auto / adaptive (a string option)
 SIGMA_DEFAULT_TEXT = f"{METHODS['polyfit'].default:g}"
 ReferenceOpt = Annotated[Optional[str], typer.Option("--reference", help="With --sigma auto: choose sigma by agreement "
@@ -32,15 +37,16 @@ ReferenceOpt = Annotated[Optional[str], typer.Option("--reference", help="With -
                                                      "(PLY/XYZ/NPY/HDF5, with or without normals) or a mesh, in the "
                                                      "mesh frame, or `source` (the training mesh the checkpoint "
                                                      "records, checked by sha256).")]
-HOpt = Annotated[float, typer.Option("--h", help="Finite-difference step (fd, sfd), normalised frame.")]
-KOpt = Annotated[Optional[int], typer.Option("--k", help="Samples per query point (polyfit, gad). Default: 128 "
-                                              "for linear fits (normals) and GAD, 256 for quadratic fits (curvature, "
-                                              "--degree 2). The paper's: --sampler iid --k 256.", show_default=False)]
-SamplerOpt = Annotated[Optional[str], typer.Option("--sampler", help="sobol-antithetic (the default of linear fits and "
-                                                   "GAD: Sobol pairs z, -z), sobol (scrambled Sobol, the default of "
-                                                   "quadratic fits), iid (the paper's), shared (one Sobol stencil for "
-                                                   "all queries), antithetic (iid pairs) or spherical (a rotated "
-                                                   "antipodal design).", show_default=False)]
+HOpt = Annotated[Optional[float], typer.Option("--h", help="Finite-difference step (fd, sfd), normalised frame. "
+                                               + length_default_help("fd"), show_default=False)]
+KOpt = Annotated[Optional[int], typer.Option("--k", help="Samples per query point (polyfit, gad). "
+                                              + fit_default_help("k") + " The paper's: --sampler iid --k 256.",
+                                              show_default=False)]
+SAMPLER_CHOICES_HELP = ("sobol-antithetic (Sobol pairs z, -z), sobol (scrambled Sobol), iid (the paper's), shared (one "
+                        "Sobol stencil for all queries), antithetic (iid pairs) or spherical (a rotated antipodal "
+                        "design).")
+SamplerOpt = Annotated[Optional[str], typer.Option("--sampler", help=SAMPLER_CHOICES_HELP + " "
+                                                   + fit_default_help("sampler"), show_default=False)]
 PointsOpt = Annotated[Optional[str], typer.Option("--points", "-p", help="Query points in the mesh's frame: "
                                                   "PLY/OBJ vertices, NPY, HDF5, CSV/XYZ text, or - for stdin.")]
 QueryPointsOpt = Annotated[Optional[str], typer.Option(
@@ -64,11 +70,11 @@ ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupt
                                           "state OUTPUT.resume (same options and seed: same result).")]
 SaveEveryOpt = Annotated[int, typer.Option("--save-every", help="Steps between resume states (0: none).")]
 CompileOpt = Annotated[Optional[bool], typer.Option("--compile/--no-compile", help="Evaluate the field through "
-                                                    "torch.compile (about 4x faster field evaluations on a CPU, "
-                                                    "after a one-off compilation of 40-110 s a graph, then a few "
-                                                    "seconds from the disk cache). Default: each graph where its "
-                                                    "own work repays the compilation ahead (the report's `compile` "
-                                                    "says why).")]
+                                                    "torch.compile (faster field evaluations on a CPU after a "
+                                                    "one-off compilation per graph, then seconds from the disk "
+                                                    "cache; measured in docs/benchmarks.md). Default: each graph "
+                                                    "where its own work repays the compilation ahead (the report's "
+                                                    "`compile` says why).")]
 MeshOpt = Annotated[Optional[Path], typer.Option("--mesh", help="Reference mesh: add accuracy metrics against "
                                                  "its ground truth (closest mesh point) to the report.")]
 EvalPointsOpt = Annotated[int, typer.Option("--eval-points", help="Ground-truth surface samples (the paper: "
@@ -96,8 +102,9 @@ TrustCodeOpt = Annotated[bool, typer.Option("--trust-file-code", help="Load a .p
                                             "members, compiled code, operators that touch files). This RUNS CODE "
                                             "FROM THE FILE: only for files you made or trust.")]
 
-StepOpt = Annotated[Optional[int], typer.Option("--step", help="nerfstudio / sdfstudio runs: the checkpoint of this "
-                                                "training step (default: the latest in nerfstudio_models/).")]
+StepOpt = Annotated[Optional[int], typer.Option("--step", "--iteration", help="Training runs (nerfstudio, sdfstudio, "
+                                                "Neuralangelo, instant-nsr-pl, NeuS): the checkpoint of this training "
+                                                "step / iteration (default: the latest).")]
 
 
 def import_source(checkpoint: Path | None, config: Path | None, frame: str | None, frame_from_mesh: Path | None,
@@ -140,10 +147,13 @@ def parse_floats(text: str, name: str) -> tuple[float, ...]:
     return values
 
 
-def sigma_settings(text: str) -> dict[str, float | str]:
+def sigma_settings(text: str | None) -> dict[str, float | str]:
     """``--sigma`` text -> keywords of OperatorOptions: ``{"sigma": 0.002, "sigma_mode": "fixed"}`` or
-    ``{"sigma_mode": "auto"}`` (usage error, exit 2, for anything else)."""
+    ``{"sigma_mode": "auto"}`` (usage error, exit 2, for anything else); ``{}`` without one (the
+    default on the field, :func:`hnf_cli.methods.default_length`)."""
     from hnf_cli.operators.bandwidth import parse_sigma
 
+    if text is None:
+        return {}
     value = parse_sigma(text)
     return {"sigma_mode": value} if isinstance(value, str) else {"sigma": value, "sigma_mode": "fixed"}

@@ -8,7 +8,6 @@ from typing import Annotated, Optional
 import typer
 
 from hnf_cli.cli.options import (
-    SIGMA_DEFAULT_TEXT,
     ChunkOpt,
     CompileOpt,
     ConfigOpt,
@@ -40,6 +39,7 @@ from hnf_cli.cli.options import (
     sigma_settings,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors, stderr
+from hnf_cli.methods import length_default_help
 
 
 @handle_errors
@@ -49,9 +49,9 @@ def normals(
                                                   "sdf), .ply (nx ny nz), .npy, .csv/.xyz, or - for stdout. "
                                                   "Default CKPT-normals.h5.")] = None,
     method: MethodOpt = "polyfit",
-    sigma: SigmaChoiceOpt = SIGMA_DEFAULT_TEXT,
+    sigma: SigmaChoiceOpt = None,
     reference: ReferenceOpt = None,
-    h: HOpt = 2 / 128,
+    h: HOpt = None,
     k: KOpt = None,
     sampler: SamplerOpt = None,
     degree: Annotated[int, typer.Option("--degree", help="Polynomial degree of the fit (1 linear as in the "
@@ -105,9 +105,14 @@ def curvature(
                                           "hessian.")] = "mean",
     method: Annotated[str, typer.Option("--method", "-m", help="polyfit (quadratic fit) or fd (central-"
                                         "difference Hessian); ad is ~0 on ReLU hybrid fields.")] = "polyfit",
-    sigma: SigmaChoiceOpt = SIGMA_DEFAULT_TEXT,
+    sigma: Annotated[Optional[str], typer.Option("--sigma", help="Std of the Gaussian samples of the quadratic fit "
+                                                 "(polyfit), normalised frame: a number, auto or adaptive. "
+                                                 + length_default_help("polyfit", curvature=True),
+                                                 show_default=False)] = None,
     reference: ReferenceOpt = None,
-    h: Annotated[float, typer.Option("--h", help="Finite-difference step (fd), normalised frame.")] = 2 / 64,
+    h: Annotated[Optional[float], typer.Option("--h", help="Finite-difference step (fd), normalised frame. "
+                                               + length_default_help("fd", curvature=True),
+                                               show_default=False)] = None,
     k: KOpt = None,
     sampler: SamplerOpt = None,
     points: QueryPointsOpt = None,

@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from hnf_cli.cli.options import (
+    GAD_SIGMA_HELP,
     CompileOpt,
     ConfigOpt,
     DeviceOpt,
@@ -27,7 +28,7 @@ from hnf_cli.cli.options import (
     import_source,
 )
 from hnf_cli.cli.support import ConsoleReporter, emit_report, handle_errors
-from hnf_cli.methods import METHODS, NORMAL_METHODS
+from hnf_cli.methods import METHODS, NORMAL_METHODS, length_default_help
 
 POLYFIT, GAD, FD, SFD = (METHODS[name] for name in ("polyfit", "gad", "fd", "sfd"))
 
@@ -60,12 +61,15 @@ def render(
     = 10.0,
     background: Annotated[str, typer.Option("--background", help="transparent, a colour name, #rrggbb or r,g,b.")]
     = "white",
-    sigma: Annotated[str, typer.Option("--sigma", help="polyfit sigma (std of its Gaussian samples), "
-                                       "normalised frame, or auto (chosen from the field, cached).")]
-    = f"{METHODS['polyfit'].default:g}",
-    gad_sigma: Annotated[float, typer.Option("--gad-sigma", help="GAD sigma, normalised frame.")] = GAD.default,
-    h: Annotated[float, typer.Option("--h", help="FD step, normalised frame.")] = FD.default,
-    sfd_h: Annotated[float, typer.Option("--sfd-h", help="SFD / SFD256 step, normalised frame.")] = SFD.default,
+    sigma: Annotated[Optional[str], typer.Option("--sigma", help="polyfit sigma (std of its Gaussian samples), "
+                                                 "normalised frame, or auto (chosen from the field, cached). "
+                                                 + length_default_help("polyfit"), show_default=False)] = None,
+    gad_sigma: Annotated[Optional[float], typer.Option("--gad-sigma", help=GAD_SIGMA_HELP + " "
+                                                       + length_default_help("gad"), show_default=False)] = None,
+    h: Annotated[Optional[float], typer.Option("--h", help="FD step, normalised frame. " + length_default_help("fd"),
+                                               show_default=False)] = None,
+    sfd_h: Annotated[Optional[float], typer.Option("--sfd-h", help="SFD / SFD256 step, normalised frame. "
+                                                   + length_default_help("sfd"), show_default=False)] = None,
     k: KOpt = None,
     sampler: SamplerOpt = None,
     degree: Annotated[int, typer.Option("--degree", help="Polynomial degree of the fit (1 or 2).")] = 1,
@@ -101,11 +105,13 @@ def render(
     emit_report(result.report, as_json=as_json, title="hnf render")
 
 
-def _sigma(text: str) -> float | str:
-    """--sigma: a number or auto (adaptive is for normals and curvature)."""
+def _sigma(text: str | None) -> float | str | None:
+    """--sigma: a number or auto (adaptive is for normals and curvature); None: the default."""
     from hnf_cli.errors import HnfUsageError
     from hnf_cli.operators.bandwidth import parse_sigma
 
+    if text is None:
+        return None
     value = parse_sigma(text)
     if value == "adaptive":
         raise HnfUsageError("hnf render takes --sigma as a number or auto; adaptive is for hnf normals and curvature")

@@ -63,9 +63,9 @@ def train(
     device: DeviceOpt = "cpu",
     compile_steps: Annotated[bool, typer.Option("--compile", help="Run the training steps through "
                                                 "torch.compile, the losses on the gradient (--eikonal, "
-                                                "--reg-from-step) included: after a one-off 20-40 s "
-                                                "compilation, measured 0.9-1.3x eager's speed for plain SDF "
-                                                "steps and 1.5x for eikonal steps (2^14 points, CPU).")] = False,
+                                                "--reg-from-step) included, after a one-off compilation; it "
+                                                "pays mainly for --eikonal and long runs (measured in "
+                                                "docs/benchmarks.md).")] = False,
     force: ForceOpt = False,
     as_json: JsonOpt = False,
     quiet: QuietOpt = False,

@@ -19,7 +19,14 @@ import torch
 from hnf_cli.evaluation.metrics import curvature_metrics, normal_metrics
 from hnf_cli.fields.checkpoint import Checkpoint
 from hnf_cli.io.points import check_in_domain
-from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, OperatorOptions, parse_methods
+from hnf_cli.methods import (
+    MESH_CURVATURE_METHODS,
+    METHODS,
+    NORMAL_METHODS,
+    OperatorOptions,
+    default_length,
+    parse_methods,
+)
 from hnf_cli.operators import curvature as curvature_operator
 from hnf_cli.operators import gradient
 
@@ -28,6 +35,12 @@ __all__ = ["MESH_CURVATURE_METHODS", "NORMAL_METHODS", "GroundTruthInField", "Me
            "parse_methods", "settings_dict"]
 
 Progress = Callable[[int], object]
+
+LENGTHS: dict[str, tuple[str, bool]] = {
+    "polyfit_sigma": ("polyfit", False), "gad_sigma": ("gad", False), "fd_h": ("fd", False), "sfd_h": ("sfd", False),
+    "curvature_sigma": ("polyfit", True), "curvature_h": ("fd", True)}
+"""The length settings of :class:`MethodSettings`: (method whose default it takes, curvature?)."""
+
 
 @dataclass(frozen=True)
 class MethodSettings:
@@ -45,6 +58,22 @@ class MethodSettings:
     degree: int = 1
     seed: int = 0
     chunk: int | None = None
+    lengths_from: dict[str, str] | None = None
+    """How each length was chosen (``polyfit_sigma`` -> ``"given"``, ``"finest cell x N (cell c)"``,
+    ``"fixed default"``), set by :meth:`on_field`; None: not recorded."""
+
+    @staticmethod
+    def on_field(field: Any, lengths: dict[str, float | None], **others: Any) -> MethodSettings:
+        """Settings whose ``lengths`` (names of :data:`LENGTHS`) left at None get their default on
+        ``field`` (:func:`~hnf_cli.methods.default_length`), with ``lengths_from`` saying how."""
+        values, how = {}, {}
+        for name, value in lengths.items():
+            method, curvature = LENGTHS[name]
+            if value is None:
+                values[name], how[name] = default_length(method, field, curvature)
+            else:
+                values[name], how[name] = value, "given"
+        return MethodSettings(**values, **others, lengths_from=how)
 
     def value(self, method: str, target: str = "normals") -> float | None:
         """The length parameter that ``method`` uses for ``target``."""
@@ -101,8 +130,13 @@ def evaluate_normals(field: Callable, truth: GroundTruthInField, method: str, va
     grad = normal_gradient(field, truth.points, method, value, settings, progress)
     seconds = time.perf_counter() - start
     metrics = normal_metrics(grad.detach().double().cpu().numpy(), truth.normals)
+    native = {}
+    if method == "native":  # which stencil and step the field's framework used
+        from hnf_cli.length_scales import native_gradient
+
+        native = {"native_gradient": native_gradient(field).to_dict()}
     return {"method": method, "target": "normals", "parameter": METHODS[method].parameter, "value": value,
-            **settings.samples(method), **metrics, "seconds": seconds}
+            **settings.samples(method), **metrics, **native, "seconds": seconds}
 
 
 def evaluate_curvature(field: Callable, truth: GroundTruthInField, method: str, value: float,
@@ -136,9 +170,13 @@ def evaluate_methods(field: Callable, truth: GroundTruthInField, methods: list[s
 
 def settings_dict(settings: MethodSettings) -> dict[str, Any]:
     """The settings as JSON / HDF5 values; an unset k or sampler is each fit's default (the rows
-    say which)."""
-    return {k: ("default" if v is None and k in ("k", "sampler") else "none" if v is None else v)
-            for k, v in asdict(settings).items()}
+    say which); ``sigma_from`` / ``h_from``: how polyfit's sigma and FD's h were chosen."""
+    out = {k: ("default" if v is None and k in ("k", "sampler") else "none" if v is None else v)
+           for k, v in asdict(settings).items() if k != "lengths_from" or v is not None}
+    if settings.lengths_from:
+        out["sigma_from"] = settings.lengths_from.get("polyfit_sigma", "none")
+        out["h_from"] = settings.lengths_from.get("fd_h", "none")
+    return out
 
 
 def markdown_table(rows: list[dict[str, Any]], title: str = "") -> str:

@@ -103,6 +103,27 @@ class HybridField(nn.Module):
                 grad = grad * slope.unsqueeze(1)
         return z, grad.transpose(1, 2)
 
+    def finest_cell(self) -> float | None:
+        """Edge of the finest grid cell in the field's input frame (:mod:`hnf_cli.length_scales`).
+
+        Native ngp / dense: level l has N_l cells across [-1, 1], so 2 / max N_l; triplane:
+        ``max_res`` texels per side, max_res - 1 cells across [-1, 1]; tcnn layout: vertices
+        1 / S_l apart on [0, 1] (tiny-cuda-nn's ``x S_l + 0.5``), twice that on [-1, 1] with the
+        signed input map. None for a grid of a single vertex.
+
+        >>> HybridField(FieldConfig(log2_table_size=10, levels=4, max_res=64)).finest_cell()
+        0.03125
+        """
+        config = self.config
+        if config.layout == "tcnn":
+            from hnf_cli.fields.tcnn import level_scales
+
+            scale = max(scale for scale, _ in level_scales(config))
+            span = 2.0 if config.input_map == "signed" else 1.0
+            return span / scale if scale > 0 else None
+        cells = config.max_res - 1 if config.arch == "triplane" else max(config.resolutions())
+        return 2.0 / cells if cells > 0 else None
+
     def grid_parameters(self) -> list[nn.Parameter]:
         return list(self.encoding.parameters())
 

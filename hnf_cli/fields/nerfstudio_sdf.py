@@ -32,6 +32,7 @@ from torch import nn
 
 from hnf_cli.errors import HnfUsageError
 from hnf_cli.fields.config import FieldConfig
+from hnf_cli.fields.mlp_parts import linear, linear_shapes, softplus_skip_sdf
 from hnf_cli.fields.tcnn import TcnnGrid, level_tables
 
 __all__ = ["NerfstudioSdf", "NerfstudioSdfConfig", "TcnnEncoding", "nerfstudio_parameter_shapes"]
@@ -155,12 +156,7 @@ def nerfstudio_parameter_shapes(config: NerfstudioSdfConfig) -> dict[str, torch.
     rows = sum(r for _, r in level_tables(config.grid_config()))
     shapes = {"encoding.params": torch.Size([rows * config.features_per_level])}
     for layer, (fan_out, fan_in) in enumerate(config.layer_shapes()):
-        if config.weight_norm:
-            shapes[f"glin{layer}.weight_g"] = torch.Size([fan_out, 1])
-            shapes[f"glin{layer}.weight_v"] = torch.Size([fan_out, fan_in])
-        else:
-            shapes[f"glin{layer}.weight"] = torch.Size([fan_out, fan_in])
-        shapes[f"glin{layer}.bias"] = torch.Size([fan_out])
+        shapes.update(linear_shapes(f"glin{layer}", fan_out, fan_in, config.weight_norm))
     return shapes
 
 
@@ -190,25 +186,22 @@ class NerfstudioSdf(nn.Module):
         self.config = config.validated()
         self.encoding = TcnnEncoding(config.grid_config())
         for layer, (fan_out, fan_in) in enumerate(config.layer_shapes()):
-            module = nn.Module()
-            if config.weight_norm:
-                module.weight_g = nn.Parameter(torch.ones(fan_out, 1))
-                module.weight_v = nn.Parameter(torch.zeros(fan_out, fan_in))
-            else:
-                module.weight = nn.Parameter(torch.zeros(fan_out, fan_in))
-            module.bias = nn.Parameter(torch.zeros(fan_out))
-            setattr(self, f"glin{layer}", module)
+            setattr(self, f"glin{layer}", linear(fan_out, fan_in, config.weight_norm))
         self.register_buffer("rotation", torch.tensor(config.frame_rotation, dtype=torch.float32).reshape(3, 3),
                              persistent=False)
         self.register_buffer("frequencies", 2.0 ** torch.arange(config.pe_frequencies, dtype=torch.float32),
                              persistent=False)
 
-    def _weight(self, layer: int) -> tuple[torch.Tensor, torch.Tensor]:
-        module = getattr(self, f"glin{layer}")
-        if self.config.weight_norm:
-            v = module.weight_v
-            return module.weight_g * v / v.norm(dim=1, keepdim=True), module.bias
-        return module.weight, module.bias
+    def finest_cell(self) -> float | None:
+        """Finest grid cell edge in hnf's normalised frame (:mod:`hnf_cli.length_scales`): the
+        grid's vertices are 1 / S apart on [0, 1]^3, which ``(p + 2) / 4`` maps from [-2, 2]^3
+        of the contracted scene, so 4 / S in the scene; the contraction is the identity inside
+        the unit ball (where scenes are placed), and normalised points differ from scene points
+        by a rotation only. None without grid features."""
+        if not self.config.use_grid_feature:
+            return None
+        scale = max(scale for scale, _ in self.encoding.grid.scales)
+        return 4.0 / scale if scale > 0 else None
 
     def contract(self, x: torch.Tensor) -> torch.Tensor:
         """nerfstudio's SceneContraction of the configured norm."""
@@ -236,16 +229,9 @@ class NerfstudioSdf(nn.Module):
         else:
             features = x.new_zeros(len(x), self.config.grid_width)
         inputs = torch.cat([x, self.positional_encoding(x), features], dim=-1)
-        out = inputs
-        last = len(self.config.layer_shapes()) - 1
-        for layer in range(last + 1):
-            if layer in self.config.skip_in:
-                out = torch.cat([out, inputs], dim=1) / math.sqrt(2)
-            weight, bias = self._weight(layer)
-            if layer == last:
-                return out @ weight[0] + bias[0]  # the SDF channel only
-            out = nn.functional.softplus(out @ weight.T + bias, beta=self.config.softplus_beta)
-        raise AssertionError("unreachable")
+        layers = [getattr(self, f"glin{layer}") for layer in range(len(self.config.layer_shapes()))]
+        config = self.config
+        return softplus_skip_sdf(inputs, layers, config.weight_norm, config.skip_in, config.softplus_beta)
 
 
 def _describe(config: NerfstudioSdfConfig) -> str:

@@ -47,7 +47,41 @@ def _nerfstudio() -> RunLayout:
                      nerfstudio.find_run, read)
 
 
-LAYOUT_FACTORIES: list[Callable[[], RunLayout]] = [_nerfstudio]
+def _neus() -> RunLayout:
+    from hnf_cli.interop import neus
+
+    def read(path: Path, options: Any, max_memory_mb: float | None) -> Any:
+        scene_frame = options.frame is not None or options.frame_from_mesh is not None
+        return neus.read_neus_run(path, step=options.step, config=options.config, scene_frame=scene_frame,
+                                  max_memory_mb=max_memory_mb)
+
+    return RunLayout("neus", "NeuS (checkpoints/ckpt_*.pth + recording/config.conf)", neus.find_run, read)
+
+
+def _neuralangelo() -> RunLayout:
+    from hnf_cli.interop import neuralangelo
+
+    def read(path: Path, options: Any, max_memory_mb: float | None) -> Any:
+        scene_frame = options.frame is not None or options.frame_from_mesh is not None
+        return neuralangelo.read_neuralangelo_run(path, step=options.step, scene_frame=scene_frame,
+                                                  max_memory_mb=max_memory_mb)
+
+    return RunLayout("neuralangelo", neuralangelo.LOOKS_FOR, neuralangelo.find_run, read)
+
+
+def _instant_nsr() -> RunLayout:
+    from hnf_cli.interop import instant_nsr
+
+    def read(path: Path, options: Any, max_memory_mb: float | None) -> Any:
+        scene_frame = options.frame is not None or options.frame_from_mesh is not None
+        return instant_nsr.read_instant_nsr_run(path, step=options.step, scene_frame=scene_frame,
+                                                max_memory_mb=max_memory_mb)
+
+    return RunLayout("instant-nsr-pl", "instant-nsr-pl (config/parsed.yaml + ckpt/epoch=*-step=*.ckpt)",
+                     instant_nsr.find_run, read)
+
+
+LAYOUT_FACTORIES: list[Callable[[], RunLayout]] = [_neuralangelo, _instant_nsr, _nerfstudio, _neus]
 """Each reader module's layout, built on first use (so importing this module imports no reader).
 A new reader appends its factory here."""
 
@@ -82,5 +116,6 @@ def layout_of(fmt: str) -> RunLayout | None:
 def unrecognised_folder(path: Path) -> HnfError:
     """The one-line error for a folder that no layout recognises (it names what was looked for)."""
     looked = "; ".join(layout.looks_for for layout in layouts())
-    return HnfError(f"{path} is a folder hnf does not recognise as a training run; it looked for: {looked}. "
-                    "Pass a run folder of one of these, or a field file (an hnf .ckpt, .ingp, .pt2, ...)")
+    return HnfError(f"{path} is a folder, not a field file, and hnf does not recognise it as a training run (it "
+                    f"looked for: {looked}); pass the .ckpt or other field file inside it, or a run folder of one "
+                    "of these")

@@ -299,17 +299,21 @@ def finish_resume_state(path: Path | None) -> None:
 
 
 def choose_sigma(ckpt: Any, opts: Any, target: str, reporter: Reporter, device: Any = "cpu") -> tuple[Any, Any]:
-    """Resolve ``--sigma auto`` / ``adaptive`` of ``opts`` (:class:`~hnf_cli.methods.OperatorOptions`) for
-    ``target`` (normals or curvature) on a checkpoint's field: ``(opts with the chosen sigma, SigmaChoice)``;
-    ``(opts, None)`` when sigma is fixed or the method takes none. The choice is cached per checkpoint
-    sha256 and settings (:func:`hnf_cli.operators.bandwidth.cached_select_sigma`)."""
+    """Resolve the lengths of ``opts`` (:class:`~hnf_cli.methods.OperatorOptions`) for ``target`` (normals
+    or curvature) on a checkpoint's field: sigma / h not given get their default on the field
+    (:func:`hnf_cli.methods.with_default_lengths`: a multiple of its finest cell, or the fixed default),
+    and ``--sigma auto`` / ``adaptive`` its choice: ``(opts with the lengths, SigmaChoice)``; ``(opts,
+    None)`` when sigma is fixed or the method takes none. The choice is cached per checkpoint sha256 and
+    settings (:func:`hnf_cli.operators.bandwidth.cached_select_sigma`)."""
     from dataclasses import replace
 
-    from hnf_cli.methods import METHODS
+    from hnf_cli.methods import METHODS, with_default_lengths
     from hnf_cli.operators.bandwidth import SigmaSearch, cached_select_sigma
 
+    opts = with_default_lengths(opts, ckpt.field, target)
     if opts.sigma_mode == "fixed" or METHODS[opts.method].parameter != "sigma":
         return opts, None
+    opts = replace(opts, sigma_from=opts.sigma_mode)  # the choice below replaces sigma
     if getattr(opts, "reference", None) is not None:
         return _reference_sigma(ckpt, opts, target, reporter, device)
     adaptive = opts.sigma_mode == "adaptive"
@@ -336,23 +340,23 @@ def _reference_sigma(ckpt: Any, opts: Any, target: str, reporter: Reporter, devi
     import torch
 
     from hnf_cli.evaluation.reference import read_reference
-    from hnf_cli.methods import METHODS
+    from hnf_cli.methods import default_length
     from hnf_cli.operators.reference_sigma import ReferenceSearch, cached_select_sigma_from_reference
 
     reference = read_reference(opts.reference, ckpt, seed=opts.seed)
-    default = METHODS["polyfit"].default if target == "normals" else METHODS["polyfit"].curvature_default
+    default, default_from = default_length("polyfit", ckpt.field, curvature=target == "curvature")
     if reference is None:
         recorded = (ckpt.source or {}).get("path")
         reporter.warn(f"--reference source: the training mesh this checkpoint records ({recorded}) is missing or has "
-                      f"changed (sha256), so sigma stays at the fixed default {default:g}")
-        return replace(opts, sigma=default, sigma_mode="fixed", reference=None), None
+                      f"changed (sha256), so sigma stays at the default {default:g} ({default_from})")
+        return replace(opts, sigma=default, sigma_from=default_from, sigma_mode="fixed", reference=None), None
     if reference.normals is None and reference.mean_curvature is None:
         # measured (docs/choosing-sigma.md#against-a-reference): normals estimated from a noisy cloud pull the
         # choice to sigma several times too large, worse than the fixed default on every shared mesh
         reporter.warn(f"--reference {opts.reference}: a point cloud without normals cannot choose sigma reliably "
-                      f"(PCA normals of noisy points favour too large a sigma), so sigma stays at the fixed default "
-                      f"{default:g}; pass a mesh or a point cloud with normals")
-        return replace(opts, sigma=default, sigma_mode="fixed", reference=None), None
+                      f"(PCA normals of noisy points favour too large a sigma), so sigma stays at the default "
+                      f"{default:g} ({default_from}); pass a mesh or a point cloud with normals")
+        return replace(opts, sigma=default, sigma_from=default_from, sigma_mode="fixed", reference=None), None
     search = ReferenceSearch(target=target, k=opts.k, sampler=opts.sampler, seed=opts.seed,
                              degree=opts.degree if target == "normals" else 2)
     points = torch.from_numpy(reference.points).float().to(device)

@@ -23,7 +23,14 @@ from hnf_cli.jobs.common import (
     prepare_mesh_job,
     require_positive,
 )
-from hnf_cli.methods import MESH_CURVATURE_METHODS, METHODS, NORMAL_METHODS, PAPER_SAMPLES, fit_samples
+from hnf_cli.methods import (
+    FRAMEWORK_METHODS,
+    MESH_CURVATURE_METHODS,
+    METHODS,
+    NORMAL_METHODS,
+    PAPER_SAMPLES,
+    fit_samples,
+)
 
 
 @dataclass
@@ -50,10 +57,9 @@ def _names(methods: str | Sequence[str], allowed: tuple[str, ...]) -> list[str]:
 def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
                         methods: str | Sequence[str] = NORMAL_METHODS,
                         curvature_methods: str | Sequence[str] = MESH_CURVATURE_METHODS,
-                        sigma: float = METHODS["polyfit"].default, gad_sigma: float = METHODS["gad"].default,
-                        h: float = METHODS["fd"].default, sfd_h: float = METHODS["sfd"].default,
-                        curvature_sigma: float = METHODS["polyfit"].curvature_default,
-                        curvature_h: float = METHODS["fd"].curvature_default, k: int | None = None,
+                        sigma: float | None = None, gad_sigma: float | None = None, h: float | None = None,
+                        sfd_h: float | None = None, curvature_sigma: float | None = None,
+                        curvature_h: float | None = None, k: int | None = None,
                         sampler: str | None = None,
                         degree: int = 1, eval_points: int = 2**18, surface: bool = True, mc_resolution: int = 256,
                         fscore_tau: float = 0.005, output: Path | None = None, chunk: int | None = None,
@@ -61,8 +67,9 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
                         reporter: Reporter = SILENT, source: Any = None) -> EvaluationReport:
     """Accuracy of each normal (and mean-curvature) operator against ``mesh``'s ground truth, with timings.
 
-    Lengths are in the field's normalised frame. Writes the JSON report to ``output``
-    (default CKPT-eval.json) and a Markdown table beside it.
+    Lengths are in the field's normalised frame; each one not given (None) is its default on
+    the field (:func:`hnf_cli.methods.default_length`), recorded in ``settings.lengths_from``.
+    Writes the JSON report to ``output`` (default CKPT-eval.json) and a Markdown table beside it.
     """
     from hnf_cli.evaluation.evaluate import MethodSettings, evaluate_methods, markdown_table, settings_dict
     from hnf_cli.evaluation.sweep import SIGMA_GRID
@@ -72,12 +79,13 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
     from hnf_cli.point_queries import OperatorOptions, check_options
 
     checkpoint, mesh = Path(checkpoint), Path(mesh)
-    method_list = _names(methods, NORMAL_METHODS)
+    method_list = _names(methods, (*NORMAL_METHODS, *FRAMEWORK_METHODS))  # native: on request only
     has_curvature = curvature_methods.strip() if isinstance(curvature_methods, str) else len(curvature_methods)
     curv_list = _names(curvature_methods, MESH_CURVATURE_METHODS) if has_curvature else []
     for name, value in (("--sigma", sigma), ("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h),
                         ("--curvature-sigma", curvature_sigma), ("--curvature-h", curvature_h)):
-        check_length(name, value, upper=max(SIGMA_GRID))  # whatever `sweep-sigma` may choose
+        if value is not None:
+            check_length(name, value, upper=max(SIGMA_GRID))  # whatever `sweep-sigma` may choose
     require_positive("--fscore-tau", fscore_tau)
     check_options(OperatorOptions(k=k, sampler=sampler, degree=degree, chunk=chunk, seed=seed))
     check_seed(seed)
@@ -100,9 +108,10 @@ def evaluate_checkpoint(checkpoint: str | Path, mesh: str | Path, *,
                     {"forward": mc_resolution**3 if surface else 0})
     ckpt, truth, torch_device = prepare_mesh_job(checkpoint, mesh, (out, md_path), force, device, eval_points,
                                                  seed, reporter, True, compile_field, work, source=source)
-    settings = MethodSettings(polyfit_sigma=sigma, gad_sigma=gad_sigma, fd_h=h, sfd_h=sfd_h,
-                              curvature_sigma=curvature_sigma, curvature_h=curvature_h, k=k, sampler=sampler,
-                              degree=degree, seed=seed, chunk=chunk)
+    lengths = {"polyfit_sigma": sigma, "gad_sigma": gad_sigma, "fd_h": h, "sfd_h": sfd_h,
+               "curvature_sigma": curvature_sigma, "curvature_h": curvature_h}
+    settings = MethodSettings.on_field(ckpt.field, lengths, k=k, sampler=sampler, degree=degree, seed=seed,
+                                       chunk=chunk)
     with reporter.bar("evaluate", n_tasks * len(truth.points)) as update:
         done = {"base": 0, "task": None}
 

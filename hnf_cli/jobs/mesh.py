@@ -38,7 +38,7 @@ from hnf_cli.jobs.common import (
     resolve_device,
     source_frame,
 )
-from hnf_cli.methods import CURVATURE_METHODS, GRADIENT_METHODS, OperatorOptions
+from hnf_cli.methods import CURVATURE_METHODS, GRADIENT_METHODS, OperatorOptions, with_default_lengths
 
 MESH_NORMALS: tuple[str, ...] = (*sorted(GRADIENT_METHODS), "mesh")
 """``--normals`` choices: an operator, or ``mesh`` for the mesh's own area-weighted normals."""
@@ -172,6 +172,8 @@ def mesh_checkpoint(checkpoint: str | Path, output: str | Path | None = None, *,
     ckpt = load_source(checkpoint, torch_device, options=source, max_memory_mb=options.operator.max_memory_mb)
     if ckpt.config.dim != 3:
         raise HnfUsageError(f"hnf mesh needs a 3D field; {checkpoint} is {ckpt.config.dim}D")
+    # sigma / h not given: their defaults on this field (the curvature takes the normals' sigma)
+    options = replace(options, operator=with_default_lengths(options.operator, ckpt.field, "normals"))
     plain_field = ckpt.field
     auto = compile_field is None
     ckpt.field = maybe_compiled(ckpt.field, compile_field, expected_evaluations(options), torch_device)

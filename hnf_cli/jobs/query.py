@@ -161,6 +161,10 @@ def _query(kind: str, checkpoint: Path, output: str | None, points: str | None, 
     }
     if choice is not None:
         report["sigma_selection"] = choice.report()
+    if opts.method == "native":  # which stencil and step the framework's own normals used
+        from hnf_cli.length_scales import native_gradient
+
+        report["native_gradient"] = native_gradient(ckpt.field).to_dict()
     accuracy = analytic_accuracy(ckpt, pts, results, quantity)
     if mesh is not None:
         accuracy = _mesh_accuracy(ckpt, mesh, source_points, datasets, quantity, reporter)

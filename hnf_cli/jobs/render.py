@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -88,16 +88,17 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
                  methods: str | Sequence[str] = "ad,fd,polyfit", shade_mode: str = "specular", azimuth: float = 30.0,
                  elevation: float = 20.0, distance: float | None = None, fov: float = 40.0,
                  resolution: str | int = "512", up: str = "y", reference: Path | None = None,
-                 error_max: float = 10.0, background: str = "white", sigma: float | str = METHODS["polyfit"].default,
-                 gad_sigma: float = METHODS["gad"].default, h: float = METHODS["fd"].default,
-                 sfd_h: float = METHODS["sfd"].default, k: int | None = None, sampler: str | None = None,
+                 error_max: float = 10.0, background: str = "white", sigma: float | str | None = None,
+                 gad_sigma: float | None = None, h: float | None = None,
+                 sfd_h: float | None = None, k: int | None = None, sampler: str | None = None,
                  degree: int = 1, chunk: int | None = None, seed: int = 0, device: str = "cpu",
                  compile_field: bool | None = None, force: bool = False, reporter: Reporter = SILENT,
                  source: Any = None) -> RenderReport:
     """Render a checkpoint's field shaded with each method's normals, side by side, to a PNG.
 
     The camera orbits the surface in the mesh frame (angles in degrees, ``distance`` in mesh
-    units, default: fit the surface in view); lengths are in the normalised frame. With a
+    units, default: fit the surface in view); lengths are in the normalised frame (None: the
+    default on the field, :func:`hnf_cli.methods.default_length`). With a
     ``reference`` mesh, a panel of the mesh and a per-pixel angle-error panel per method.
     """
 
@@ -118,10 +119,9 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
     R.check_fov(fov)
     R.up_vector(up)
     bg = R.parse_background(background)
-    if sigma != "auto":
-        check_length("--sigma", sigma)
-    for name, value in (("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h)):
-        check_length(name, value)
+    for name, value in (("--sigma", sigma), ("--gad-sigma", gad_sigma), ("--h", h), ("--sfd-h", sfd_h)):
+        if value is not None and value != "auto":
+            check_length(name, value)
     require_positive("--error-max", error_max)
     require_positive("--distance", distance, allow_none=True)
     if not (math.isfinite(elevation) and -90 <= elevation <= 90):
@@ -189,9 +189,12 @@ def render_field(checkpoint: str | Path, output: str | Path | None = None, *,
                                reference=None if reference is None else str(reference))
         if "polyfit" in method_list:
             auto, choice = choose_sigma(ckpt, auto, "normals", reporter, torch_device)
-        sigma = auto.sigma
-    settings = MethodSettings(polyfit_sigma=sigma, gad_sigma=gad_sigma, fd_h=h, sfd_h=sfd_h, k=k, sampler=sampler,
-                              degree=degree, seed=seed, chunk=chunk)
+        sigma = auto.sigma if choice is not None else None
+    settings = MethodSettings.on_field(ckpt.field, {"polyfit_sigma": sigma, "gad_sigma": gad_sigma, "fd_h": h,
+                                                    "sfd_h": sfd_h}, k=k, sampler=sampler, degree=degree, seed=seed,
+                                       chunk=chunk)
+    if choice is not None:
+        settings = replace(settings, lengths_from={**settings.lengths_from, "polyfit_sigma": "auto"})
 
     # ---- normals and pictures per method
     rows_report: dict[str, dict[str, Any]] = {}

@@ -103,6 +103,10 @@ def gradient(
         return autodiff_gradient(field, points, **chunking)
     if method == "fd":
         return finite_difference_gradient(field, points, h=_need(h, "h", method), **chunking)
+    if method == "native":  # the field's framework's own stencil and epsilon (hnf_cli.operators.native)
+        from hnf_cli.operators.native import field_native_gradient
+
+        return field_native_gradient(field, points, **chunking)
     if method == "sfd":
         return stochastic_finite_difference_gradient(
             field,
