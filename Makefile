@@ -3,9 +3,13 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 RUNS   ?= runs
-MESHES ?= ../shared/meshes
+# the benchmark meshes (make meshes checks them): MESHES=DIR or HNF_MESHES=DIR for a copy elsewhere
+HNF_MESHES ?= ../shared/meshes
+MESHES ?= $(HNF_MESHES)
+# where torch's wheel comes from: empty is pip's default index; TORCH_INDEX=URL passes --index-url URL
+TORCH_INDEX ?=
 
-.PHONY: help setup demo test lint docs bench bench-fields bench-operators render mesh table1 table2 table2-arch bench-finetune image-gradients collisions advection advection-checks clean
+.PHONY: help setup meshes demo test lint docs bench bench-fields bench-operators render mesh table1 table2 table2-arch bench-finetune image-gradients collisions advection advection-checks clean
 
 # `make` alone lists the targets (below) instead of installing anything
 .DEFAULT_GOAL := help
@@ -16,17 +20,31 @@ help:
 	  printf "  %-18s %s\n", substr($$0, 1, n - 1), substr($$0, n + 2); next } \
 	  /^##/ { sub(/^## ?/, ""); printf "  %-18s %s\n", "", $$0 }' $(firstword $(MAKEFILE_LIST))
 
-## setup: create .venv with the CPU build of torch 2.13.0 and hnf (editable) + test tools, and
-## nerfstudio 1.1.5 without its dependencies (its field modules' few imports only) for the tests
-## that check hnf against nerfstudio's own SDFField (hnf itself never imports nerfstudio)
+## setup: create .venv with torch 2.13.0 (from TORCH_INDEX: docs/install.md says what to pass for
+## a CPU-only or a CUDA machine), hnf (editable) + test tools, and nerfstudio 1.1.5 without its
+## dependencies (its field modules' few imports only) for the tests that check hnf against
+## nerfstudio's own SDFField (hnf itself never imports nerfstudio)
 NERFSTUDIO_TEST_DEPS := jaxtyping msgspec websockets imageio tensorboard
 setup:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX),)
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	$(BIN)/python -m pip install --quiet --no-deps nerfstudio==1.1.5 viser==0.2.7
 	$(BIN)/python -m pip install --quiet $(NERFSTUDIO_TEST_DEPS)
+
+## meshes: check the benchmark meshes in MESHES (or HNF_MESHES) against benchmarks/meshes.sha256;
+## render, mesh, table1, table2 and the bench-* targets on the bunny need them (docs/install.md)
+MESHES_HELP := pass MESHES=DIR (or HNF_MESHES=DIR) for a copy elsewhere; docs/install.md\#benchmark-meshes says where they come from
+meshes:
+	@test -d $(MESHES) || { echo "error: the benchmark meshes are not in $(MESHES): $(MESHES_HELP)" >&2; exit 2; }
+	@cd $(MESHES) && sha256sum --quiet -c $(CURDIR)/benchmarks/meshes.sha256 \
+	  || { echo "error: the meshes in $(MESHES) differ from benchmarks/meshes.sha256 (above): $(MESHES_HELP)" >&2; exit 1; }
+	@echo "the $$(wc -l < benchmarks/meshes.sha256) benchmark meshes in $(MESHES) match benchmarks/meshes.sha256"
+
+# a target that needs a missing mesh stops with one line (not make's "No rule to make target")
+$(MESHES)/%.obj:
+	@echo "error: $@ is missing (a benchmark mesh): $(MESHES_HELP)" >&2; exit 2
 
 ## demo: the main job on the built-in torus (no download, no shared file): train a
 ## field, then autodiff vs polynomial-fit normals (errors against the exact torus) and
@@ -162,6 +180,15 @@ bench-gpu:
 	@mkdir -p $(BENCH_RESULTS)
 	$(BIN)/python benchmarks/bench_gpu.py --out $(BENCH_RESULTS)/gpu
 
+## bench-native: normals of NeuS, Neuralangelo and instant-nsr-pl runs (fitted to the torus, saved as
+## each trainer writes them) read by hnf: AD, polyfit, fd and the framework's own rule (issue 41);
+## a few minutes each, into benchmarks/results/native_*.{md,json}
+.PHONY: bench-native
+bench-native:
+	$(BENCH_PY) benchmarks/bench_native_neus.py --seed 0 --threads 1
+	$(BENCH_PY) benchmarks/bench_native_neuralangelo.py --seed 0 --threads 1
+	$(BENCH_PY) benchmarks/bench_native_instant_nsr.py --seed 0 --threads 1
+
 ## bench-sigma: --sigma auto / adaptive vs a fine ground-truth sweep on the trained default fields in
 ## $(SIGMA_FIELDS) and a torus field (issue 16); a rerun measures only the shapes not done yet
 SIGMA_FIELDS ?= $(RUNS)/fields
@@ -249,13 +276,15 @@ RENDER_OUT ?= $(RUNS)/render-bunny.png
 # the checkpoint is a prerequisite only when missing: ../shared is laid anew each session,
 # so its newer mesh would otherwise retrain an existing field
 render: $(if $(wildcard $(RUNS)/bunny.ckpt),,$(RUNS)/bunny.ckpt)
-	HNF="$(HNF)" PYTHON=$(BIN)/python REPORT=$(RUNS)/render-bunny-$(RENDER_RES).json bash examples/render_bunny.sh \
-	  $(RUNS)/bunny.ckpt $(MESHES)/bunny.obj $(RENDER_OUT) $(RENDER_RES)
+	@test -f $(MESHES)/bunny.obj || { echo "error: $(MESHES)/bunny.obj is missing (a benchmark mesh): $(MESHES_HELP)" >&2; exit 2; }
+	$(THREADS_ENV)HNF=$(BIN)/hnf PYTHON=$(BIN)/python REPORT=$(RUNS)/render-bunny-$(RENDER_RES).json \
+	  bash examples/render_bunny.sh $(RUNS)/bunny.ckpt $(MESHES)/bunny.obj $(RENDER_OUT) $(RENDER_RES)
 
 ## mesh: hnf mesh of the bunny field at 256^3 with polyfit vertex normals, checked against the mesh,
 ##   and the picture of it with its polyfit normals beside its own normals (docs/mesh-bunny.png)
 MESH_OUT ?= docs/mesh-bunny.png
 mesh: $(if $(wildcard $(RUNS)/bunny.ckpt),,$(RUNS)/bunny.ckpt)
+	@test -f $(MESHES)/bunny.obj || { echo "error: $(MESHES)/bunny.obj is missing (a benchmark mesh): $(MESHES_HELP)" >&2; exit 2; }
 	@mkdir -p $(RUNS)/mesh
 	$(HNF) mesh $(RUNS)/bunny.ckpt -o $(RUNS)/mesh/bunny.ply --mesh $(MESHES)/bunny.obj --force
 	$(BIN)/python examples/mesh_picture.py $(RUNS)/mesh/bunny.ply $(MESH_OUT)
@@ -267,7 +296,9 @@ mesh: $(if $(wildcard $(RUNS)/bunny.ckpt),,$(RUNS)/bunny.ckpt)
 ARCH    ?= ngp
 FULL    ?=
 THREADS ?=
-HNF     := $(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)$(BIN)/hnf
+# THREADS_ENV prefixes a recipe's command; HNF is such a command (never pass it as a program path)
+THREADS_ENV := $(if $(THREADS),OMP_NUM_THREADS=$(THREADS) ,)
+HNF     := $(THREADS_ENV)$(BIN)/hnf
 SHAPES  := $(basename $(notdir $(wildcard $(MESHES)/*.obj)))
 T1      := $(RUNS)/table1-$(ARCH)$(if $(FULL),-full,)
 # the paper's samples for every fit of Table 1 (i.i.d. Gaussian, k = 256), whatever hnf's defaults are
@@ -317,6 +348,7 @@ table1-dask-train:
 .PRECIOUS: $(T1)/%.ckpt
 
 $(T1)/table1.md: $(SHAPES:%=$(T1)/%.eval.json)
+	@$(if $(SHAPES),:,echo "error: no benchmark mesh (.obj) in $(MESHES): $(MESHES_HELP)" >&2; exit 2)
 	$(BIN)/python benchmarks/tables.py table1 $@ $^ --arch $(ARCH) --settings "$(T1_SETTINGS)"
 
 $(T1)/%.ckpt: | $(MESHES)/%.obj
@@ -392,6 +424,7 @@ table2-arch: $(T2)/table2.md
 .PRECIOUS: $(T2)/%.pre.ckpt $(T2)/%.eikonal.ckpt $(T2)/%.fd-eikonal.ckpt $(T2)/%.ft-polyfit.ckpt $(T2)/%.ft-fd.ckpt
 
 $(T2)/table2.md: $(foreach s,$(TABLE2_SHAPES),$(T2_VARIANTS:%=$(T2)/$(s).%.eval.json))
+	@$(if $(TABLE2_SHAPES),:,echo "error: no benchmark mesh (.obj) in $(MESHES): $(MESHES_HELP)" >&2; exit 2)
 	$(BIN)/python benchmarks/tables.py table2 $@ $(T2) $(TABLE2_SHAPES) --arch $(ARCH) --settings "$(T2_SETTINGS)"
 
 ifeq ($(PRE_FIELDS),)

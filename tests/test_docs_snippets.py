@@ -1,7 +1,9 @@
 """Every code block in README.md and docs/*.md runs as written, or is checked against the CLI.
 
 - ``python`` blocks run: those of one file in order, in one namespace, in a scratch folder
-  that holds ``runs/quickstart/torus.ckpt`` (a small field of the name `make demo` writes).
+  that holds ``runs/quickstart/torus.ckpt`` (a small field of the name `make demo` writes);
+  the tutorial pages (``docs/tutorial-*.md``) run whole, shell blocks too, in
+  tests/test_docs_tutorials.py.
 - ``sh`` / ``bash`` blocks are checked, not run (most start long jobs): each ``hnf`` command's
   subcommand and options must be in ``hnf SUB --help``; each ``make`` target must be a rule of
   the Makefile and each ``VAR=value`` a variable it uses; each ``python examples/X.py``
@@ -68,7 +70,8 @@ def extract(path: Path) -> list[Snippet]:
 
 ALL = [s for f in FILES for s in extract(f)]
 SHELL = [s for s in ALL if s.lang in SHELL_LANGS]
-PYTHON_FILES = sorted({s.path for s in ALL if s.lang in PYTHON_LANGS})
+# tutorial pages run with their own data, shell blocks included: tests/test_docs_tutorials.py
+PYTHON_FILES = sorted({s.path for s in ALL if s.lang in PYTHON_LANGS and not s.path.name.startswith("tutorial-")})
 
 
 # --- the CLI and the Makefile as the checks see them -------------------------------------------
