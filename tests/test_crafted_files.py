@@ -149,11 +149,12 @@ def test_npy_header_declaring_huge_array_is_refused(tiny, tmp_path):
         handle.write(bytes(64))
     result = run_limited(["normals", str(tiny.checkpoint), "--points", str(huge), "-o", str(tmp_path / "o.h5")],
                          tmp_path)
-    assert_refused(result, "declared shape (10000000000, 3)", "over the budget")
+    # the header is bounded by the file's size before the memory budget is asked (issue 40)
+    assert_refused(result, "shape (10000000000, 3)", "truncated")
     # forced block by block (--shard 1/1, since issue 19): it declares more than the file holds
     result = run_limited(["normals", str(tiny.checkpoint), "--points", str(huge), "-o", str(tmp_path / "o.h5"),
                           "--shard", "1/1"], tmp_path)
-    assert_refused(result, "declared shape (10000000000, 3)", "truncated")
+    assert_refused(result, "shape (10000000000, 3)", "truncated")
 
 
 def test_compressed_hdf5_points_declaring_huge_array_are_refused(tiny, tmp_path):

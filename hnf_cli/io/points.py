@@ -270,8 +270,8 @@ def check_numeric_dtype(dtype: np.dtype, what: str) -> None:
     dtype = np.dtype(dtype)
     if dtype.names is not None or dtype.subdtype is not None or dtype.kind not in NUMERIC_KINDS:
         shown = str(dtype)
-        raise HnfError(f"{what}: its dtype is {shown[:40] + '...' if len(shown) > 40 else shown}, not float or "
-                       "integer numbers; store float32/float64 arrays")
+        raise HnfError(f"{what}: its dtype is {shown[:40] + '...' if len(shown) > 40 else shown}, not a numeric "
+                       "(float or integer) array; store the points as a float32 / float64 float array")
 
 
 def npy_header(path: Path, what: str) -> tuple[tuple[int, ...], bool, np.dtype, int]:
