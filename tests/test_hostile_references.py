@@ -420,7 +420,8 @@ HDF5_CASES = {
     "string-normals": (lambda f: (f.__setitem__("points", np.ones((5, 3))),
                                   f.create_dataset("normals", shape=(5, 3), dtype="S100000000")),
                        "dataset 'normals': its dtype is |S100000000"),
-    "string-points": (lambda f: f.create_dataset("points", shape=(3, 3), dtype="S100000000"), "not a numeric (float or integer)"),
+    "string-points": (lambda f: f.create_dataset("points", shape=(3, 3), dtype="S100000000"),
+                      "not a numeric (float or integer)"),
 }
 
 
