@@ -32,7 +32,8 @@ from hnf_cli.fields.checkpoint import Checkpoint, file_sha256, load_checkpoint
 from hnf_cli.io.limits import check_regular_file, check_torch_archive, memory_budget_bytes
 
 FORMATS = ("hnf", "instant-ngp", "tcnn-state", "hnf-derivatives", "torch.export", "torchscript", "nerfstudio",
-           "python")
+           "neuralangelo", "instant-nsr-pl", "neus", "python")
+"""Every ``source.format`` a field can carry (the run-folder ones are :mod:`hnf_cli.interop.runs`' layouts)."""
 INSTANT_NGP_INFLATION = 0.005
 
 
