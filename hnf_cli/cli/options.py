@@ -87,7 +87,8 @@ FieldArg = Annotated[Optional[Path], typer.Argument(
          "in it). Omit it with --field.", show_default=False)]
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="Imported fields: the tiny-cuda-nn JSON config "
                                                    "(encoding and network blocks) of a module state or "
-                                                   "hnf-derivatives checkpoint.")]
+                                                   "hnf-derivatives checkpoint; for a NeuS run, its .conf "
+                                                   "(default: the run's recording/config.conf).")]
 FrameOpt = Annotated[Optional[str], typer.Option("--frame", help="Imported fields: SCALE,OX,OY,OZ, the field's "
                                                  "coordinates of a mesh point x are (x - O) * SCALE (default: the "
                                                  "source's own frame, [0, 1]^3 for instant-ngp).")]
