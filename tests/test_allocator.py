@@ -34,9 +34,14 @@ def _faults(mode: str) -> int:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
 def test_freed_blocks_are_reused_instead_of_faulted_in_again():
-    plain, kept = _faults("plain"), _faults("keep")
+    plain = _faults("plain")
     # measured: about 61000 faults by default (glibc trims the heap after each round and
-    # faults the pages in again), 9000-12000 with the freed blocks kept
+    # faults the pages in again), 9000-12000 with the freed blocks kept; on a busy machine one
+    # run of the kept mode once gave 18432 of 55133: other work only adds faults, so the fewer
+    # of two runs is the measurement
+    kept = _faults("keep")
+    if kept >= plain / 3:
+        kept = min(kept, _faults("keep"))
     assert plain > 30_000
     assert kept < plain / 3
 
