@@ -37,6 +37,7 @@ from hnf_cli.fields.checkpoint import Checkpoint, weights_mismatch
 from hnf_cli.fields.config import TCNN_ACTIVATIONS, TCNN_HASHES, TCNN_INTERPOLATIONS
 from hnf_cli.fields.instant_nsr_sdf import InstantNsrSdf, InstantNsrSdfConfig, instant_nsr_parameter_shapes
 from hnf_cli.interop.config_schema import REQUIRED, Setting, read_settings, short
+from hnf_cli.interop.runs import names_a_file
 from hnf_cli.interop.tcnn_config import INPUT_ALIGNMENTS, OUTPUT_ALIGNMENTS
 from hnf_cli.io.limits import check_allocation, check_regular_file, check_torch_archive, memory_budget_bytes
 from hnf_cli.io.safe_yaml import load_plain_yaml
@@ -85,21 +86,13 @@ def find_run(path: Path) -> tuple[Path, Path | None] | None:
     # parsed.yaml by name (lstat): a FIFO or device there is named by the reader's
     # check_regular_file, not taken for "not a run"
     if path.is_dir():
-        return (path / CONFIG, None) if _named(path / CONFIG) and (path / CKPT_DIR).is_dir() else None
+        return (path / CONFIG, None) if names_a_file(path / CONFIG) and (path / CKPT_DIR).is_dir() else None
     if path.name == CONFIG.name and path.parent.name == CONFIG.parent.name:
         return (path, None) if (path.parent.parent / CKPT_DIR).is_dir() else None
-    if path.suffix == ".ckpt" and path.parent.name == CKPT_DIR and _named(path.parent.parent / CONFIG):
+    if path.suffix == ".ckpt" and path.parent.name == CKPT_DIR and names_a_file(path.parent.parent / CONFIG):
         return path.parent.parent / CONFIG, path
     return None
 
-
-def _named(path: Path) -> bool:
-    """Whether ``path`` exists as a name (any kind of file, a dangling symlink included)."""
-    try:
-        path.lstat()
-    except OSError:
-        return False
-    return not path.is_dir()
 
 
 def _table(config: Any, *keys: str) -> Any:

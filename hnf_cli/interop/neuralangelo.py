@@ -46,6 +46,7 @@ from hnf_cli.fields.neuralangelo_sdf import (
     neuralangelo_parameter_shapes,
 )
 from hnf_cli.interop.config_schema import Setting, read_settings, short
+from hnf_cli.interop.runs import names_a_file
 from hnf_cli.io.limits import check_allocation, check_regular_file, check_torch_archive, memory_budget_bytes
 
 __all__ = ["CHECKPOINT", "find_run", "read_neuralangelo_run", "sdf_settings"]
@@ -103,21 +104,13 @@ def find_run(path: Path) -> tuple[Path, Path | None] | None:
     # config.yaml by name (lstat): a FIFO or device there is named by the reader's
     # check_regular_file, not taken for "not a log folder"
     if path.is_dir():
-        return (path / CONFIG_NAME, None) if _named(path / CONFIG_NAME) and _has_checkpoints(path) else None
-    if path.name == CONFIG_NAME and _named(path) and _has_checkpoints(path.parent):
+        return (path / CONFIG_NAME, None) if names_a_file(path / CONFIG_NAME) and _has_checkpoints(path) else None
+    if path.name == CONFIG_NAME and names_a_file(path) and _has_checkpoints(path.parent):
         return path, None
-    if (CHECKPOINT.match(path.name) or path.name == LATEST_CHECKPOINT) and _named(path.parent / CONFIG_NAME):
+    if (CHECKPOINT.match(path.name) or path.name == LATEST_CHECKPOINT) and names_a_file(path.parent / CONFIG_NAME):
         return path.parent / CONFIG_NAME, path
     return None
 
-
-def _named(path: Path) -> bool:
-    """Whether ``path`` exists as a name other than a folder (a dangling symlink included)."""
-    try:
-        path.lstat()
-    except OSError:
-        return False
-    return not path.is_dir()
 
 
 def _table(parent: Any, key: str, what: str, required: bool = True) -> dict[str, Any]:

@@ -18,7 +18,7 @@ from typing import Any
 
 from hnf_cli.errors import HnfError
 
-__all__ = ["LAYOUTS", "RunLayout", "find_layout", "layout_of", "unrecognised_folder"]
+__all__ = ["LAYOUTS", "RunLayout", "find_layout", "layout_of", "names_a_file", "unrecognised_folder"]
 
 
 @dataclass(frozen=True)
@@ -97,6 +97,17 @@ def layouts() -> list[RunLayout]:
 
 LAYOUTS = layouts
 """Alias: ``LAYOUTS()`` lists the layouts."""
+
+
+def names_a_file(path: Path) -> bool:
+    """Whether ``path`` exists as a name other than a folder (a FIFO, a device or a dangling
+    symlink included): layouts recognise their files by name, and the reader's
+    :func:`~hnf_cli.io.limits.check_regular_file` then names what is wrong with one."""
+    try:
+        path.lstat()
+    except OSError:
+        return False
+    return not path.is_dir()
 
 
 def find_layout(path: Path) -> RunLayout | None:
