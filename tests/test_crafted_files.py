@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import io
 import os
-import resource
 import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
@@ -23,6 +21,7 @@ import pytest
 import torch
 
 from hnf_cli.errors import HnfError
+from tests.forked_cli import run_hnf
 from tests.reliability_support import listing, tiny_field
 
 # Address-space limit of the child: torch's import maps about 1.5 GiB of virtual memory;
@@ -36,14 +35,11 @@ def tiny(tmp_path_factory):
     return tiny_field(tmp_path_factory)
 
 
-def _limit_memory() -> None:
-    resource.setrlimit(resource.RLIMIT_AS, (CHILD_AS_LIMIT, CHILD_AS_LIMIT))
-
-
 def run_limited(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    """``hnf ARGS`` in a child process of its own under CHILD_AS_LIMIT, forked from a warm server
+    (tests/forked_cli.py: a fresh interpreter would spend 3 s importing torch per case)."""
     env = {**os.environ, "HNF_MAX_MEMORY_MB": BUDGET_MB, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "hnf_cli", *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=120, preexec_fn=_limit_memory)
+    return run_hnf(args, cwd, env, CHILD_AS_LIMIT, timeout=120)
 
 
 def assert_refused(result: subprocess.CompletedProcess, *needles: str) -> None:

@@ -3,10 +3,11 @@
 Each tutorial page (``docs/tutorial-*.md``) gets a scratch folder holding what its reader
 would bring (a mesh, a nerfstudio run folder); its blocks then run in that folder as written,
 ``python`` blocks in one namespace, ``sh`` blocks through ``bash -e`` with ``hnf`` standing
-for this checkout's ``python -m hnf_cli``. To stay fast, options are appended to some
-commands (click keeps the last value of a repeated option): a short training for
-``hnf train``, fewer points for ``--n`` / ``--eval-points`` / the sweep, 48^3 for ``hnf mesh``,
-``--no-compile`` (no compile-policy probe: seconds per command).
+for this checkout's ``hnf`` (its ``main``, each command in a process of its own forked from a
+server that imported torch once: tests/forked_cli.py, saving 4 s of imports a command).
+To stay fast, options are appended to some commands (click keeps the last value of a repeated
+option): a short training for ``hnf train``, fewer points for ``--n`` / ``--eval-points``,
+the sweep's coarse level only, 32^3 for ``hnf mesh``, ``--no-compile`` (no compile-policy probe: seconds per command).
 Every file a command names with ``-o`` must exist afterwards. Blocks marked
 ``<!-- skip-snippet: ... -->`` are skipped (tests/test_docs_snippets.py checks them).
 """
@@ -21,17 +22,18 @@ from pathlib import Path
 
 import pytest
 
+from tests.forked_cli import CLIENT, serving_hnf
 from tests.test_docs_snippets import ROOT, Snippet, extract
 
 TUTORIALS = sorted((ROOT / "docs").glob("tutorial-*.md"))
 # appended to each hnf subcommand in the tests (the page's own values stay what a user runs)
 SHORTER = {
-    "train": "--steps 200 --batch 4096 --pool-size 32768 --log2-table-size 12 --quiet",
+    "train": "--steps 150 --batch 2048 --pool-size 16384 --log2-table-size 12 --quiet",
     "normals": "--no-compile --quiet",
     "curvature": "--no-compile --quiet",
-    "evaluate": "--eval-points 512 --no-compile --quiet",
-    "sweep-sigma": "--eval-points 512 --fine 2 --no-compile --quiet",
-    "mesh": "--resolution 48 --no-compile --quiet",
+    "evaluate": "--eval-points 256 --no-compile --quiet",
+    "sweep-sigma": "--eval-points 256 --fine 0 --no-compile --quiet",
+    "mesh": "--resolution 32 --no-compile --quiet",
     "import": "--quiet",
 }
 N_POINTS = 512  # --n N becomes --n 512
@@ -51,15 +53,17 @@ hnf() {{
     if [ "$previous" = "--n" ]; then args+=("{N_POINTS}"); else args+=("$a"); fi
     previous=$a
   done
-  "{sys.executable}" -m hnf_cli "${{args[@]}}" "${{extra[@]}}"
+  "{sys.executable}" -c "$HNF_CLIENT" "${{args[@]}}" "${{extra[@]}}"
 }}
 """
 
 
 def run_shell_block(code: str, folder: Path) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "HNF_CACHE_DIR": str(folder / ".cache")}
-    run = subprocess.run(["bash", "-e", "-c", hnf_function() + code], cwd=folder, capture_output=True, text=True,
-                         env=env, timeout=900)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "HNF_CACHE_DIR": str(folder / ".cache"),
+           "HNF_CLIENT": CLIENT}
+    with serving_hnf(folder) as server:
+        run = subprocess.run(["bash", "-e", "-c", hnf_function() + code], cwd=folder, capture_output=True,
+                             text=True, env={**env, **server}, timeout=900)
     assert run.returncode == 0, f"the block failed (exit {run.returncode}):\n{code}\n{run.stderr[-3000:]}"
     for output in re.findall(r"(?:^|\s)-o\s+(\S+)", code):
         assert (folder / output).exists(), f"`-o {output}` wrote nothing:\n{code}"

@@ -184,7 +184,7 @@ def test_step_picks_a_checkpoint_and_the_dataparser_frame_is_applied(tmp_path, c
     assert "original frame" in ckpt.source["frame"]
 
 
-def _trained(encoding: type, steps: int = 300) -> tuple[torch.nn.Module, SDFFieldConfig]:
+def _trained(encoding: type, steps: int = 150) -> tuple[torch.nn.Module, SDFFieldConfig]:
     """The small field fitted to the exact torus SDF (values only, as an SDF fit sees them)."""
     field, config = build_field(encoding, log2_hashmap_size=14, num_levels=8, max_res=256, smoothstep=False)
     field.train()
