@@ -2,10 +2,12 @@ site_name: hnf
 site_description: Accurate derivatives (normals, curvature) for hybrid neural fields
 docs_dir: docs
 site_dir: site
-# generated at build time: cli-reference.md from the Typer app, changelog.md from git log
+# generated at build time: cli-reference.md from the Typer app, changelog.md from git log,
+# architecture.md's module map from the modules' docstrings
 hooks:
   - docs/hooks/cli_reference.py
   - docs/hooks/changelog.py
+  - docs/hooks/module_tree.py
 exclude_docs: |
   hooks/
 plugins:

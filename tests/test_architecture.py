@@ -1,7 +1,9 @@
-"""docs/architecture.md's tree names every module of hnf_cli, no module exceeds 600 lines, the CLI loads lazily."""
+"""docs/architecture.md's generated module map names every module of hnf_cli (each has a docstring),
+no module exceeds 600 lines, the CLI loads lazily."""
 
 from __future__ import annotations
 
+import importlib.util
 import re
 from pathlib import Path
 
@@ -9,27 +11,39 @@ ROOT = Path(__file__).resolve().parents[1]
 MAX_LINES = 600
 
 
-def _tree_modules() -> set[str]:
-    text = (ROOT / "docs" / "architecture.md").read_text()
-    tree = text.split("## Tree", 1)[1].split("```")[1]
-    folders: list[str] = []
-    modules = set()
-    for line in tree.splitlines():
-        match = re.match(r"^( *)(\S+)", line)
-        if not match:
-            continue
-        depth, name = len(match.group(1)) // 2, match.group(2)
-        folders = folders[:depth]
-        if name.endswith("/"):
-            folders.append(name.rstrip("/"))
-        elif name.endswith(".py"):
-            modules.add("/".join([*folders, name]))
-    return modules
+def _module_map():
+    spec = importlib.util.spec_from_file_location("docs_hook_module_tree", ROOT / "docs" / "hooks" / "module_tree.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
-def test_the_tree_matches_the_package():
-    actual = {str(p.relative_to(ROOT)) for p in (ROOT / "hnf_cli").rglob("*.py")}
-    assert _tree_modules() == actual
+MODULE_MAP = _module_map()
+
+
+def test_every_module_says_what_it_is():
+    """architecture.md's module map shows each module's first docstring sentence: none may lack one."""
+    missing = [str(p.relative_to(ROOT)) for p in sorted((ROOT / "hnf_cli").rglob("*.py"))
+               if not MODULE_MAP.summary(p)]
+    assert missing == []
+
+
+def test_the_module_map_lists_every_module():
+    page = MODULE_MAP.module_map_markdown()
+    listed = set(re.findall(r"^\*\*`([^`]+)/`\*\*$", page, re.M))
+    actual_folders = {str(p.parent.relative_to(ROOT)) for p in (ROOT / "hnf_cli").rglob("*.py")}
+    assert listed == actual_folders
+    rows = re.findall(r"^\| `([^`]+\.py)` \|", page, re.M)
+    assert len(rows) == len(list((ROOT / "hnf_cli").rglob("*.py")))
+    assert MODULE_MAP.MARKER in (ROOT / "docs" / "architecture.md").read_text()
+
+
+def test_the_summary_is_the_first_sentence(tmp_path):
+    module = tmp_path / "m.py"
+    module.write_text('"""Points on a level set, by :func:`project` (``x`` | y). More text.\n\nDetails."""\n')
+    assert MODULE_MAP.summary(module) == "Points on a level set, by `project` (`x` \\| y)"
+    (tmp_path / "bare.py").write_text("x = 1\n")
+    assert MODULE_MAP.summary(tmp_path / "bare.py") == ""
 
 
 def test_no_module_over_600_lines():
