@@ -368,7 +368,7 @@ $(T1)/%.eval.json: $(T1)/%.ckpt
 	mv $@.tmp.json $@; mv $@.tmp.md $(T1)/$*.eval.md
 
 ## bench-finetune: fine-tuning variants (the defaults, the old defaults, no surface weight, no
-##   jitter, and sigma 0.007 / k 128 / surface weight 30 without and with it, docs/commands.md) on
+##   jitter, and sigma 0.007 / k 128 / surface weight 30 without and with it, docs/design-notes.md) on
 ##   FT_CALIBRATION shapes' pre-trained fields in $(RUNS)/table2-ngp, judged on seed-1 points:
 ##   AD angle ratio, Chamfer, F-score, surface drift (how hnf finetune's defaults were chosen)
 FT_CALIBRATION ?= bunny fandisk

@@ -144,7 +144,7 @@ i.i.d. samples at k = 256 (geometric mean; worst shape 0.96x) for half the evalu
 quadratic fit needs its k = 256 (at 128 every sampler is worse than i.i.d. 256) and Sobol
 samples give 0.92x (worst 0.94x); GAD's error is the autodiff noise it averages, which no
 design reduces faster than 1 / sqrt(k): Sobol at k = 256 gives 0.98x (worst 0.99x), every
-sampler at 128 1.24-1.27x. Figures in docs/benchmarks.md (``make bench-frontier``)."""
+sampler at 128 1.24-1.27x. Per-shape tables: ``make bench-frontier``; summary in docs/benchmarks.md."""
 
 
 def fit_samples(operator: str, sampler: str | None = None, k: int | None = None) -> tuple[str, int]:

@@ -111,7 +111,7 @@ class FinetuneConfig:
     ``weight_average`` 0.99 and 600 steps on the bunny and fandisk fields (ground-truth
     points and Chamfer samples of seed 1; Table 2 reports seed 0): AD angle ratio
     0.30 / 0.28, Chamfer +0.2 / +1.6 %; lambda 1e-2 gave 0.29 / 0.24 at +1.2 / +3.7 %
-    (docs/commands.md lists every variant tried)."""
+    (the variants: ``make bench-finetune``; docs/design-notes.md#fine-tuning)."""
     batch: int = 4096
     """Points per step, drawn with replacement from the pool."""
     pool_size: int = 2**18
