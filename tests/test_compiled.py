@@ -47,11 +47,13 @@ def test_compiled_values_match_and_one_graph_serves_every_size():
 
 
 def test_gradients_run_the_plain_module():
+    # autodiff never differentiates through the compiled forward graph: without a compiled gradient
+    # graph (that one: tests/test_spatial_gradient.py) it runs the plain module, compiling nothing
     field = _field("dense")
-    wrapped = CompiledField(field)
+    wrapped = CompiledField(field, graphs=("forward",))
     x = _points(50)
     torch.testing.assert_close(autodiff_gradient(wrapped, x), autodiff_gradient(field, x))
-    assert wrapped._compiled is None  # autodiff never went through the compiler
+    assert wrapped._compiled is None and wrapped.compile_seconds == {}
 
 
 def test_compiler_failure_falls_back_with_one_warning(monkeypatch):

@@ -24,7 +24,8 @@ import math
 import os
 import pickle
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import Any
 
@@ -62,13 +63,49 @@ class ForeignLayout:
     """How a checkpoint holds a network of another framework's architecture."""
 
     config_class: Any
-    """Typed settings dataclass with ``from_dict(dict)`` (validated) and ``to_dict()``."""
+    """Typed settings dataclass with ``from_dict(dict)`` (validated) and ``to_dict()``: for the
+    network modules, :func:`settings_from_dict` and :func:`settings_to_dict`."""
     module_class: Any
     """``module_class(settings)``: the nn.Module (its ``config`` attribute is the settings)."""
     parameter_shapes: Any
     """``settings -> {name: torch.Size}`` of every weight, from the settings alone."""
     describe: Any
     """``settings -> str``: one line for ``hnf info`` and reports."""
+
+
+MAX_LIST_SETTING = 64
+"""Entries a list-valued network setting (skip layers, a frame rotation) may have in a file."""
+
+
+def settings_to_dict(settings: Any) -> dict[str, Any]:
+    """A foreign network's settings dataclass as checkpoint data (its tuples as lists)."""
+    return {name: list(value) if isinstance(value, tuple) else value for name, value in asdict(settings).items()}
+
+
+def settings_from_dict(settings_class: Any, data: Any) -> Any:
+    """``settings_class`` from checkpoint data, validated (``.validated()``): a table of its own
+    keys only, each tuple setting given as a list of at most :data:`MAX_LIST_SETTING` entries.
+
+    >>> from hnf_cli.fields.neus_sdf import NeusSdfConfig
+    >>> settings_from_dict(NeusSdfConfig, {"skip_in": [4]}).skip_in
+    (4,)
+    """
+    if not isinstance(data, dict):
+        raise HnfUsageError("the field config is not a table")
+    known = {f.name: f for f in dataclass_fields(settings_class)}
+    unknown = sorted(map(str, set(data) - set(known)))
+    if unknown:
+        raise HnfUsageError(f"unknown field settings {unknown[:3]}")
+    values = dict(data)
+    for name, value in data.items():
+        if str(known[name].type).startswith("tuple"):
+            if not isinstance(value, (list, tuple)) or len(value) > MAX_LIST_SETTING:
+                raise HnfUsageError(f"the field setting {name} must be a list of at most {MAX_LIST_SETTING} entries")
+            values[name] = tuple(value)
+    try:
+        return settings_class(**values).validated()
+    except TypeError as exc:  # a value of the wrong type that a check compared or did arithmetic with
+        raise HnfUsageError(f"the field settings are not usable ({exc})") from None
 
 
 def foreign_layout(name: str) -> ForeignLayout | None:

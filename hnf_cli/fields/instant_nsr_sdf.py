@@ -31,13 +31,14 @@ layer are used.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import nn
 
 from hnf_cli.errors import HnfUsageError
+from hnf_cli.fields.checkpoint import ForeignLayout, settings_from_dict, settings_to_dict
 from hnf_cli.fields.config import TCNN_ACTIVATIONS, TCNN_HASHES, TCNN_INTERPOLATIONS, FieldConfig
 from hnf_cli.fields.tcnn import TcnnActivation, TcnnGrid, level_scales, level_tables
 from hnf_cli.length_scales import NativeGradient
@@ -145,19 +146,11 @@ class InstantNsrSdfConfig:
         return self
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return settings_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> InstantNsrSdfConfig:
-        if not isinstance(data, dict):
-            raise HnfUsageError("the field config is not a table")
-        unknown = sorted(set(data) - {f.name for f in fields(cls)})
-        if unknown:
-            raise HnfUsageError(f"unknown field settings {unknown[:3]}")
-        try:
-            return cls(**data).validated()
-        except TypeError as exc:
-            raise HnfUsageError(f"the field settings are not usable ({exc})") from None
+        return settings_from_dict(cls, data)
 
 
 def instant_nsr_parameter_shapes(config: InstantNsrSdfConfig) -> dict[str, torch.Size]:
@@ -243,13 +236,5 @@ def _describe(config: InstantNsrSdfConfig) -> str:
             f"{config.features_per_level}, {config.network} {config.hidden_layers} x {config.hidden})")
 
 
-def _layout() -> Any:
-    from hnf_cli.fields.checkpoint import ForeignLayout
-
-    return ForeignLayout(InstantNsrSdfConfig, InstantNsrSdf, instant_nsr_parameter_shapes, _describe)
-
-
-def __getattr__(name: str) -> Any:  # LAYOUT built lazily: checkpoint.py imports this module on demand
-    if name == "LAYOUT":
-        return _layout()
-    raise AttributeError(name)
+LAYOUT = ForeignLayout(InstantNsrSdfConfig, InstantNsrSdf, instant_nsr_parameter_shapes, _describe)
+"""How a checkpoint holds this network (``config["layout"]``, :data:`hnf_cli.fields.checkpoint.FOREIGN_LAYOUTS`)."""

@@ -24,13 +24,14 @@ Only the SDF row of the last layer is computed.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import nn
 
 from hnf_cli.errors import HnfUsageError
+from hnf_cli.fields.checkpoint import ForeignLayout, settings_from_dict, settings_to_dict
 from hnf_cli.fields.config import FieldConfig
 from hnf_cli.fields.mlp_parts import linear, linear_shapes, softplus_skip_sdf
 from hnf_cli.fields.tcnn import TcnnGrid, level_tables
@@ -130,25 +131,11 @@ class NerfstudioSdfConfig:
         return self
 
     def to_dict(self) -> dict[str, Any]:
-        data = asdict(self)
-        data["skip_in"], data["frame_rotation"] = list(self.skip_in), list(self.frame_rotation)
-        return data
+        return settings_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NerfstudioSdfConfig:
-        if not isinstance(data, dict):
-            raise HnfUsageError("the field config is not a table")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise HnfUsageError(f"unknown field settings {unknown[:3]}")
-        values = dict(data)
-        for name in ("skip_in", "frame_rotation"):
-            if name in values:
-                if not isinstance(values[name], (list, tuple)):
-                    raise HnfUsageError(f"{name} must be a list")
-                values[name] = tuple(values[name])
-        return cls(**values).validated()
+        return settings_from_dict(cls, data)
 
 
 def nerfstudio_parameter_shapes(config: NerfstudioSdfConfig) -> dict[str, torch.Size]:
@@ -239,13 +226,5 @@ def _describe(config: NerfstudioSdfConfig) -> str:
             f"MLP {config.num_layers} x {config.hidden_dim})")
 
 
-def _layout() -> Any:
-    from hnf_cli.fields.checkpoint import ForeignLayout
-
-    return ForeignLayout(NerfstudioSdfConfig, NerfstudioSdf, nerfstudio_parameter_shapes, _describe)
-
-
-def __getattr__(name: str) -> Any:  # LAYOUT built lazily: checkpoint.py imports this module on demand
-    if name == "LAYOUT":
-        return _layout()
-    raise AttributeError(name)
+LAYOUT = ForeignLayout(NerfstudioSdfConfig, NerfstudioSdf, nerfstudio_parameter_shapes, _describe)
+"""How a checkpoint holds this network (``config["layout"]``, :data:`hnf_cli.fields.checkpoint.FOREIGN_LAYOUTS`)."""

@@ -27,7 +27,7 @@ The normalised frame hnf's operators work in is the model frame.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from hnf_cli.errors import HnfUsageError
+from hnf_cli.fields.checkpoint import ForeignLayout, settings_from_dict, settings_to_dict
 from hnf_cli.fields.config import FieldConfig
 from hnf_cli.fields.mlp_parts import linear, linear_shapes, linear_weight
 from hnf_cli.fields.nerfstudio_sdf import TcnnEncoding
@@ -152,23 +153,11 @@ class NeuralangeloSdfConfig:
         return self
 
     def to_dict(self) -> dict[str, Any]:
-        data = asdict(self)
-        data["skip"] = list(self.skip)
-        return data
+        return settings_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NeuralangeloSdfConfig:
-        if not isinstance(data, dict):
-            raise HnfUsageError("the field config is not a table")
-        unknown = sorted(set(data) - {f.name for f in fields(cls)})
-        if unknown:
-            raise HnfUsageError(f"unknown field settings {unknown[:3]}")
-        values = dict(data)
-        if "skip" in values:
-            if not isinstance(values["skip"], (list, tuple)) or len(values["skip"]) > 64:
-                raise HnfUsageError("skip must be a list of layer numbers")
-            values["skip"] = tuple(values["skip"])
-        return cls(**values).validated()
+        return settings_from_dict(cls, data)
 
 
 def level_resolutions(levels: int, min_logres: int, max_logres: int) -> list[int]:
@@ -281,13 +270,5 @@ def _describe(config: NeuralangeloSdfConfig) -> str:
             f"MLP {config.num_layers} x {config.hidden_dim}, iteration {config.iteration})")
 
 
-def _layout() -> Any:
-    from hnf_cli.fields.checkpoint import ForeignLayout
-
-    return ForeignLayout(NeuralangeloSdfConfig, NeuralangeloSdf, neuralangelo_parameter_shapes, _describe)
-
-
-def __getattr__(name: str) -> Any:  # LAYOUT built lazily: checkpoint.py imports this module on demand
-    if name == "LAYOUT":
-        return _layout()
-    raise AttributeError(name)
+LAYOUT = ForeignLayout(NeuralangeloSdfConfig, NeuralangeloSdf, neuralangelo_parameter_shapes, _describe)
+"""How a checkpoint holds this network (``config["layout"]``, :data:`hnf_cli.fields.checkpoint.FOREIGN_LAYOUTS`)."""

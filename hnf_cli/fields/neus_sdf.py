@@ -23,13 +23,14 @@ default) and NeuS's normals are autodiff gradients, so there is no native numeri
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import nn
 
 from hnf_cli.errors import HnfUsageError
+from hnf_cli.fields.checkpoint import ForeignLayout, settings_from_dict, settings_to_dict
 from hnf_cli.fields.mlp_parts import linear, linear_shapes, softplus_skip_sdf
 
 __all__ = ["NeusSdf", "NeusSdfConfig", "neus_parameter_shapes"]
@@ -103,24 +104,11 @@ class NeusSdfConfig:
         return self
 
     def to_dict(self) -> dict[str, Any]:
-        data = asdict(self)
-        data["skip_in"], data["frame_rotation"] = list(self.skip_in), list(self.frame_rotation)
-        return data
+        return settings_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NeusSdfConfig:
-        if not isinstance(data, dict):
-            raise HnfUsageError("the field config is not a table")
-        unknown = sorted(set(data) - {f.name for f in fields(cls)})
-        if unknown:
-            raise HnfUsageError(f"unknown field settings {unknown[:3]}")
-        values = dict(data)
-        for name in ("skip_in", "frame_rotation"):
-            if name in values:
-                if not isinstance(values[name], (list, tuple)) or len(values[name]) > 64:
-                    raise HnfUsageError(f"{name} must be a short list")
-                values[name] = tuple(values[name])
-        return cls(**values).validated()
+        return settings_from_dict(cls, data)
 
 
 def neus_parameter_shapes(config: NeusSdfConfig) -> dict[str, torch.Size]:
@@ -172,13 +160,5 @@ def _describe(config: NeusSdfConfig) -> str:
             f"frequencies, scale {config.scale:g})")
 
 
-def _layout() -> Any:
-    from hnf_cli.fields.checkpoint import ForeignLayout
-
-    return ForeignLayout(NeusSdfConfig, NeusSdf, neus_parameter_shapes, _describe)
-
-
-def __getattr__(name: str) -> Any:  # LAYOUT built lazily: checkpoint.py imports this module on demand
-    if name == "LAYOUT":
-        return _layout()
-    raise AttributeError(name)
+LAYOUT = ForeignLayout(NeusSdfConfig, NeusSdf, neus_parameter_shapes, _describe)
+"""How a checkpoint holds this network (``config["layout"]``, :data:`hnf_cli.fields.checkpoint.FOREIGN_LAYOUTS`)."""
