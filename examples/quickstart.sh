@@ -8,7 +8,7 @@ out=${1:-runs/quickstart}
 hnf=${HNF:-.venv/bin/hnf}
 python=${PYTHON:-python3}   # the summary needs only the standard library
 mkdir -p "$out"
-echo "training a field on the exact torus SDF (progress below; about 100 s on an idle 2-core CPU)"
+echo "training a field on the exact torus SDF (progress below; how long it takes: docs/benchmarks.md#headline-figures)"
 $hnf train --shape torus -o "$out/torus.ckpt" --force --json > "$out/train.json"
 # each run writes NAME.report.json beside its output; for a field trained on an analytic
 # shape it holds the errors against the exact normals and mean curvature
