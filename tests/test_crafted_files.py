@@ -326,3 +326,26 @@ def test_pickle_expansion_counts_shared_references_and_passes_real_checkpoints(t
     with zipfile.ZipFile(tiny.checkpoint) as archive:
         pickled = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
     assert check_pickle_expansion(pickled, "x", "fix") < 10**4
+
+
+def test_a_zip_listing_too_many_members_is_refused_before_zipfile_parses_it(tiny, tmp_path, monkeypatch):
+    """A torch-style archive of 100,001 empty members (zip64): its end record is read and the file
+    refused before zipfile builds a ZipInfo per member, by the CLI and by every torch reader."""
+    from hnf_cli.io.limits import MAX_ZIP_ENTRIES, check_torch_archive
+
+    crafted = tmp_path / "many.ckpt"
+    with zipfile.ZipFile(crafted, "w") as archive:
+        for i in range(MAX_ZIP_ENTRIES + 1):
+            archive.writestr(f"archive/data/{i}", b"")
+    result = run_limited(["normals", str(crafted), "--n", "8", "-o", str(tmp_path / "out.h5")], tmp_path)
+    assert_refused(result, f"lists {MAX_ZIP_ENTRIES + 1:,} members")
+    assert not (tmp_path / "out.h5").exists()
+
+    def parsed(*args, **kwargs):
+        raise AssertionError("zipfile.ZipFile was called")
+
+    monkeypatch.setattr(zipfile, "ZipFile", parsed)
+    with pytest.raises(HnfError, match=f"lists {MAX_ZIP_ENTRIES + 1:,} members"):
+        check_torch_archive(crafted, 2**30, "checkpoint", "fix")
+    monkeypatch.undo()
+    check_torch_archive(tiny.checkpoint, 2**30, "checkpoint", "fix")  # a real one passes

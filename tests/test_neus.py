@@ -453,7 +453,7 @@ def test_zip_directory_size_matches_zipfiles_own_reading(tmp_path):
     (an entry is 46 bytes plus its name: APPNOTE 4.3.12), plain and zip64 (> 65535 entries)."""
     import zipfile
 
-    from hnf_cli.interop.neus import zip_directory_size
+    from hnf_cli.io.limits import zip_directory_size
 
     for name, count in (("small.npz", 7), ("zip64.npz", 65536 + 10)):
         path = _zip_with(tmp_path / name, [f"m{i}.npy" for i in range(count)])

@@ -28,7 +28,6 @@ from __future__ import annotations
 import io
 import math
 import re
-import struct
 import zipfile
 from dataclasses import dataclass, replace
 from pathlib import Path, PurePosixPath
@@ -42,9 +41,15 @@ from hnf_cli.fields.checkpoint import Checkpoint, weights_mismatch
 from hnf_cli.fields.neus_sdf import IDENTITY, NeusSdf, NeusSdfConfig, neus_parameter_shapes
 from hnf_cli.interop.config_schema import REQUIRED, Setting, read_settings, short
 from hnf_cli.io.hocon import load_hocon
-from hnf_cli.io.limits import check_allocation, check_regular_file, check_torch_archive, memory_budget_bytes
+from hnf_cli.io.limits import (
+    check_allocation,
+    check_regular_file,
+    check_torch_archive,
+    check_zip_directory,
+    memory_budget_bytes,
+)
 
-__all__ = ["NeusRun", "find_run", "read_neus_run", "read_scale_mat", "sdf_settings", "zip_directory_size"]
+__all__ = ["NeusRun", "find_run", "read_neus_run", "read_scale_mat", "sdf_settings"]
 
 CHECKPOINT = re.compile(r"ckpt_(\d+)\.pth\Z")
 CHECKPOINT_DIR = "checkpoints"
@@ -170,48 +175,6 @@ def _field_weights(path: Path, budget: int) -> tuple[dict[str, torch.Tensor], in
     return weights, step if isinstance(step, int) and not isinstance(step, bool) else None
 
 
-_EOCD = struct.Struct("<4s4H2LH")
-"""A zip's end of central directory record: signature, disk numbers, entry counts (this disk,
-total), directory size and offset, comment length (PKWARE APPNOTE 4.3.16)."""
-_ZIP64_LOCATOR = struct.Struct("<4sLQL")
-_ZIP64_EOCD = struct.Struct("<4sQ2H2L4Q")
-
-
-def zip_directory_size(path: Path) -> tuple[int, int] | None:
-    """(entries, central directory bytes) a zip file declares in its end record (zip64's where
-    the classic fields overflow), read from its last 64 kB only; None when it has no end record.
-
-    Found as :mod:`zipfile` finds it (at the very end, else the last signature within the comment
-    window), so the count bounds what ``zipfile.ZipFile`` would parse; the directory size matters
-    too, since ``zipfile`` reads entries until it has consumed that many bytes.
-
-    >>> import tempfile, zipfile; f = Path(tempfile.mkdtemp()) / "a.zip"
-    >>> with zipfile.ZipFile(f, "w") as z: z.writestr("a", b"1"); z.writestr("bb", b"2")
-    >>> zip_directory_size(f)
-    (2, 95)
-    """
-    with open(path, "rb") as handle:
-        size = handle.seek(0, 2)
-        start = max(0, size - _EOCD.size - 2**16)
-        handle.seek(start)
-        tail = handle.read()
-        at = len(tail) - _EOCD.size if tail[-_EOCD.size:].startswith(b"PK\x05\x06") else tail.rfind(b"PK\x05\x06")
-        if at < 0 or at + _EOCD.size > len(tail):
-            return None
-        fields = _EOCD.unpack_from(tail, at)
-        entries, directory = fields[4], fields[5]
-        locator_at = start + at - _ZIP64_LOCATOR.size
-        if locator_at >= 0:
-            handle.seek(locator_at)
-            locator = _ZIP64_LOCATOR.unpack(handle.read(_ZIP64_LOCATOR.size))
-            if locator[0] == b"PK\x06\x07" and 0 <= locator[2] <= size - _ZIP64_EOCD.size:
-                handle.seek(locator[2])
-                record = _ZIP64_EOCD.unpack(handle.read(_ZIP64_EOCD.size))
-                if record[0] == b"PK\x06\x06":
-                    entries, directory = max(entries, record[7]), max(directory, record[8])
-    return entries, directory
-
-
 def read_scale_mat(path: Path) -> np.ndarray:
     """``scale_mat_0`` of a NeuS cameras file (an ``.npz``) as a 4x4 float64 array, read
     member by member with no pickle and a bounded size."""
@@ -219,10 +182,7 @@ def read_scale_mat(path: Path) -> np.ndarray:
     size = check_regular_file(path, "NeuS cameras file")
     if size > MAX_CAMERAS_BYTES:
         raise HnfError(f"NeuS cameras file {path} is {size} bytes, far larger than a cameras file; {fix}")
-    declared = zip_directory_size(path)  # before zipfile parses a directory of a million members
-    if declared is not None and (declared[0] > MAX_CAMERAS_ENTRIES or declared[1] > MAX_CAMERAS_DIRECTORY_BYTES):
-        raise HnfError(f"NeuS cameras file {path} lists {declared[0]:,} members ({declared[1]:,} bytes of zip "
-                       f"directory), more than a cameras file's {MAX_CAMERAS_ENTRIES:,}; corrupt or crafted? {fix}")
+    check_zip_directory(path, "NeuS cameras file", fix, MAX_CAMERAS_ENTRIES, MAX_CAMERAS_DIRECTORY_BYTES)
     try:
         with zipfile.ZipFile(path) as archive:
             info = archive.getinfo("scale_mat_0.npy")

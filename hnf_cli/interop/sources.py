@@ -29,7 +29,7 @@ import torch
 
 from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint, file_sha256, load_checkpoint
-from hnf_cli.io.limits import check_regular_file, check_torch_archive, memory_budget_bytes
+from hnf_cli.io.limits import check_regular_file, check_torch_archive, check_zip_directory, memory_budget_bytes
 
 FORMATS = ("hnf", "instant-ngp", "tcnn-state", "hnf-derivatives", "torch.export", "torchscript", "nerfstudio",
            "neuralangelo", "instant-nsr-pl", "neus", "python")
@@ -105,6 +105,7 @@ def detect_format(path: Path) -> str:
         return "instant-ngp"
     if not zipfile.is_zipfile(path):
         return "hnf"  # load_checkpoint says what is wrong with it
+    check_zip_directory(path, "field file", "pass a checkpoint or a field file of a format hnf reads (docs/interop.md)")
     with zipfile.ZipFile(path) as archive:
         names = archive.namelist()
     if any(n.endswith("archive_format") or "serialized_exported_program" in n or n.startswith("models/")

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import os
 import pickletools
+import struct
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -147,6 +148,67 @@ MAX_COMPRESSED_MEMBER_BYTES = 64 * 2**20
 """Largest declared size of a member that may be compressed (TorchScript's code files)."""
 
 
+_EOCD = struct.Struct("<4s4H2LH")
+"""A zip's end of central directory record: signature, disk numbers, entry counts (this disk,
+total), directory size and offset, comment length (PKWARE APPNOTE 4.3.16)."""
+_ZIP64_LOCATOR = struct.Struct("<4sLQL")
+_ZIP64_EOCD = struct.Struct("<4sQ2H2L4Q")
+
+
+def zip_directory_size(path: Path) -> tuple[int, int] | None:
+    """(entries, central directory bytes) a zip file declares in its end record (zip64's where
+    the classic fields overflow), read from its last 64 kB only; None when it has no end record.
+
+    Found as :mod:`zipfile` finds it (at the very end, else the last signature within the comment
+    window), so the count bounds what ``zipfile.ZipFile`` would parse; the directory size matters
+    too, since ``zipfile`` reads entries until it has consumed that many bytes.
+
+    >>> import tempfile, zipfile; f = Path(tempfile.mkdtemp()) / "a.zip"
+    >>> with zipfile.ZipFile(f, "w") as z: z.writestr("a", b"1"); z.writestr("bb", b"2")
+    >>> zip_directory_size(f)
+    (2, 95)
+    """
+    with open(path, "rb") as handle:
+        size = handle.seek(0, 2)
+        start = max(0, size - _EOCD.size - 2**16)
+        handle.seek(start)
+        tail = handle.read()
+        at = len(tail) - _EOCD.size if tail[-_EOCD.size:].startswith(b"PK\x05\x06") else tail.rfind(b"PK\x05\x06")
+        if at < 0 or at + _EOCD.size > len(tail):
+            return None
+        fields = _EOCD.unpack_from(tail, at)
+        entries, directory = fields[4], fields[5]
+        locator_at = start + at - _ZIP64_LOCATOR.size
+        if locator_at >= 0:
+            handle.seek(locator_at)
+            locator = _ZIP64_LOCATOR.unpack(handle.read(_ZIP64_LOCATOR.size))
+            if locator[0] == b"PK\x06\x07" and 0 <= locator[2] <= size - _ZIP64_EOCD.size:
+                handle.seek(locator[2])
+                record = _ZIP64_EOCD.unpack(handle.read(_ZIP64_EOCD.size))
+                if record[0] == b"PK\x06\x06":
+                    entries, directory = max(entries, record[7]), max(directory, record[8])
+    return entries, directory
+
+
+MAX_ZIP_ENTRIES = 100_000
+"""Most members a zip archive hnf reads may list: ``torch.save`` writes one per tensor (a
+checkpoint with its optimizer state: thousands), ``torch.export`` / ``torch.jit`` one per weight and
+code file. Read from the end record before :class:`zipfile.ZipFile` parses the central directory,
+whose memory (a ``ZipInfo`` of about 0.5 kB per member) and time grow with the count."""
+MAX_ZIP_DIRECTORY_BYTES = 512 * MAX_ZIP_ENTRIES
+"""Largest central directory read (an entry is 46 bytes plus its name, about 60-120 for torch's)."""
+
+
+def check_zip_directory(path: str | Path, what: str, fix: str, max_entries: int = MAX_ZIP_ENTRIES,
+                        max_directory_bytes: int = MAX_ZIP_DIRECTORY_BYTES) -> None:
+    """Refuse (:class:`HnfError`) a zip file whose end record declares more than ``max_entries``
+    members or ``max_directory_bytes`` of central directory, before anything parses it."""
+    declared = zip_directory_size(Path(path))
+    if declared is not None and (declared[0] > max_entries or declared[1] > max_directory_bytes):
+        raise HnfError(f"{what} {path} lists {declared[0]:,} members ({declared[1]:,} bytes of zip directory), "
+                       f"more than the {max_entries:,} hnf reads in such a file; corrupt or crafted? {fix}")
+
+
 def check_torch_archive(path: str | Path, budget_bytes: int, what: str, fix: str,
                         may_compress: Callable[[str], bool] | None = None) -> None:
     """Check a ``torch.save`` zip archive's members before ``torch.load`` reads them.
@@ -160,6 +222,7 @@ def check_torch_archive(path: str | Path, budget_bytes: int, what: str, fix: str
     is what the readers allocate, and counts against the budget.
     """
     path = Path(path)
+    check_zip_directory(path, what, fix)
     try:
         with zipfile.ZipFile(path) as archive:
             members = archive.infolist()
