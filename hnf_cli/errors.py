@@ -28,3 +28,16 @@ class HnfFileNotFoundError(HnfError, FileNotFoundError):
 
     exit_code: int = 1
 
+
+
+def exception_reason(exc: BaseException) -> str:
+    """The first line of ``exc``'s message (at most 160 characters), or its type's name when it
+    has none: what a one-line error says of a library failure.
+
+    >>> exception_reason(ValueError("bad header\\nat byte 12"))
+    'bad header'
+    >>> exception_reason(KeyError())
+    'KeyError'
+    """
+    text = str(exc).strip()
+    return text.splitlines()[0][:160] if text else type(exc).__name__

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError, HnfUsageError, exception_reason
 
 PROBE_SIZES = (5, 7)
 
@@ -56,7 +56,7 @@ class ExternalField(nn.Module):
         except (HnfError, MemoryError, KeyboardInterrupt):
             raise
         except Exception as exc:  # the program failed on this batch (the probe's passed): one line, not a traceback
-            reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+            reason = exception_reason(exc)
             raise HnfError(f"the field failed on a batch of {len(points)} points ({type(exc).__name__}: {reason}); "
                            "it answered hnf's probe, so it fails only on some batches") from None
         if isinstance(out, (tuple, list)):
@@ -73,7 +73,7 @@ def check_output(field: ExternalField, what: str, fix: str) -> ExternalField:
             with torch.no_grad():
                 raw = field.inner(points)
         except Exception as exc:  # the user's program failed: one line, with the likely cause
-            reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+            reason = exception_reason(exc)
             raise HnfError(f"{what} failed on a batch of {n} points of shape ({n}, {field.config.dim}) ({reason}); "
                            f"{fix}") from None
         if isinstance(raw, (tuple, list)) and raw:

@@ -32,7 +32,7 @@ from typing import Any
 
 import torch
 
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError, HnfUsageError, exception_reason
 from hnf_cli.fields.checkpoint import Checkpoint, weights_mismatch
 from hnf_cli.fields.config import TCNN_ACTIVATIONS, TCNN_HASHES, TCNN_INTERPOLATIONS
 from hnf_cli.fields.instant_nsr_sdf import InstantNsrSdf, InstantNsrSdfConfig, instant_nsr_parameter_shapes
@@ -256,7 +256,7 @@ def lightning_checkpoint(path: Path, budget: int, what: str) -> dict[str, Any]:
     try:
         names = torch.serialization.get_unsafe_globals_in_checkpoint(str(path))
     except Exception as exc:  # noqa: BLE001 - damaged pickle: one line
-        raise HnfError(f"cannot read {what} {path} ({_reason(exc)}); {fix}") from None
+        raise HnfError(f"cannot read {what} {path} ({exception_reason(exc)}); {fix}") from None
     foreign = sorted(n for n in names if n not in INERT_NAMES and not n.startswith(INERT_MODULES))
     if foreign:
         raise HnfError(f"{what} {path} pickles Python objects ({', '.join(foreign[:3])}) that a training checkpoint "
@@ -268,15 +268,10 @@ def lightning_checkpoint(path: Path, budget: int, what: str) -> dict[str, Any]:
         with torch.serialization.safe_globals([_placeholder(n) for n in names]):
             data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except Exception as exc:  # noqa: BLE001 - unsafe or damaged: either way not loaded
-        raise HnfError(f"cannot load {what} {path} safely ({_reason(exc)}); {fix}") from None
+        raise HnfError(f"cannot load {what} {path} safely ({exception_reason(exc)}); {fix}") from None
     if not isinstance(data, dict) or not isinstance(data.get("state_dict"), dict):
         raise HnfError(f"{path} is not a Lightning checkpoint (no 'state_dict'); {fix}")
     return data
-
-
-def _reason(exc: Exception) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0][:160] if text else type(exc).__name__
 
 
 def _vanilla_state(weights: dict[str, Any], settings: InstantNsrSdfConfig, feature_dim: int,

@@ -35,7 +35,8 @@ from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint, weights_mismatch
 from hnf_cli.fields.nerfstudio_sdf import NerfstudioSdf, NerfstudioSdfConfig, nerfstudio_parameter_shapes
 from hnf_cli.interop.config_schema import Setting, read_settings, short
-from hnf_cli.io.limits import check_allocation, check_regular_file, check_torch_archive, memory_budget_bytes
+from hnf_cli.interop.runs import load_trainer_checkpoint
+from hnf_cli.io.limits import check_allocation, check_regular_file, memory_budget_bytes
 from hnf_cli.io.safe_json import parse_json
 from hnf_cli.io.safe_yaml import load_plain_yaml
 
@@ -238,13 +239,7 @@ def checkpoint_of(config_path: Path, config: dict[str, Any], step: int | None) -
 
 def _field_weights(path: Path, budget: int) -> dict[str, torch.Tensor]:
     fix = "pass a checkpoint nerfstudio's trainer wrote"
-    check_regular_file(path, "nerfstudio checkpoint")
-    check_torch_archive(path, budget, "nerfstudio checkpoint", fix)
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - unsafe (pickled objects) or damaged: either way not loaded
-        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-        raise HnfError(f"cannot load nerfstudio checkpoint {path} safely ({reason}); {fix}") from None
+    data = load_trainer_checkpoint(path, budget, "nerfstudio checkpoint", fix)
     pipeline = data.get("pipeline") if isinstance(data, dict) else None
     if not isinstance(pipeline, dict):
         raise HnfError(f"{path} is not a nerfstudio checkpoint (no 'pipeline' weights); {fix}")

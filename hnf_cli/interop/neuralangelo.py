@@ -46,8 +46,8 @@ from hnf_cli.fields.neuralangelo_sdf import (
     neuralangelo_parameter_shapes,
 )
 from hnf_cli.interop.config_schema import Setting, read_settings, short
-from hnf_cli.interop.runs import names_a_file
-from hnf_cli.io.limits import check_allocation, check_regular_file, check_torch_archive, memory_budget_bytes
+from hnf_cli.interop.runs import load_trainer_checkpoint, names_a_file
+from hnf_cli.io.limits import check_allocation, check_regular_file, memory_budget_bytes
 
 __all__ = ["CHECKPOINT", "find_run", "read_neuralangelo_run", "sdf_settings"]
 
@@ -219,12 +219,7 @@ def _sdf_weights(path: Path, prefix: str, budget: int) -> tuple[dict[str, torch.
     size = check_regular_file(path, "Neuralangelo checkpoint")
     # mapped, not loaded: the file's own size bounds what it may declare; the SDF's share is
     # checked against the budget by the caller
-    check_torch_archive(path, max(budget, size), "Neuralangelo checkpoint", fix)
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as exc:  # noqa: BLE001 - unsafe (pickled objects) or damaged: either way not loaded
-        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-        raise HnfError(f"cannot load Neuralangelo checkpoint {path} safely ({reason}); {fix}") from None
+    data = load_trainer_checkpoint(path, max(budget, size), "Neuralangelo checkpoint", fix, mmap=True)
     model = data.get("model") if isinstance(data, dict) else None
     if not isinstance(model, dict):
         raise HnfError(f"{path} is not a Neuralangelo checkpoint (no 'model' weights); {fix}")

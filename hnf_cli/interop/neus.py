@@ -40,11 +40,11 @@ from hnf_cli.errors import HnfError, HnfUsageError
 from hnf_cli.fields.checkpoint import Checkpoint, weights_mismatch
 from hnf_cli.fields.neus_sdf import IDENTITY, NeusSdf, NeusSdfConfig, neus_parameter_shapes
 from hnf_cli.interop.config_schema import REQUIRED, Setting, read_settings, short
+from hnf_cli.interop.runs import load_trainer_checkpoint
 from hnf_cli.io.hocon import load_hocon
 from hnf_cli.io.limits import (
     check_allocation,
     check_regular_file,
-    check_torch_archive,
     check_zip_directory,
     memory_budget_bytes,
 )
@@ -155,13 +155,7 @@ def sdf_settings(conf: dict[str, Any], what: str) -> tuple[NeusSdfConfig, dict[s
 def _field_weights(path: Path, budget: int) -> tuple[dict[str, torch.Tensor], int | None]:
     """``sdf_network_fine`` of a checkpoint (names as ``SDFNetwork`` has them) and its ``iter_step``."""
     fix = "pass a checkpoint NeuS's exp_runner.py wrote"
-    check_regular_file(path, "NeuS checkpoint")
-    check_torch_archive(path, budget, "NeuS checkpoint", fix)
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as exc:  # noqa: BLE001 - unsafe (pickled objects) or damaged: either way not loaded
-        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-        raise HnfError(f"cannot load NeuS checkpoint {path} safely ({reason}); {fix}") from None
+    data = load_trainer_checkpoint(path, budget, "NeuS checkpoint", fix, mmap=True)
     network = data.get("sdf_network_fine") if isinstance(data, dict) else None
     if not isinstance(network, dict):
         raise HnfError(f"{path} is not a NeuS checkpoint (no 'sdf_network_fine' weights); {fix}")

@@ -130,3 +130,21 @@ def unrecognised_folder(path: Path) -> HnfError:
     return HnfError(f"{path} is a folder, not a field file, and hnf does not recognise it as a training run (it "
                     f"looked for: {looked}); pass the .ckpt or other field file inside it, or a run folder of one "
                     "of these")
+
+
+def load_trainer_checkpoint(path: Path, budget_bytes: int, what: str, fix: str, *, mmap: bool = False) -> Any:
+    """A checkpoint a framework's trainer wrote, as plain data: ``torch.load(weights_only=True)``
+    (memory-mapped with ``mmap``) after :func:`~hnf_cli.io.limits.check_regular_file` and
+    :func:`~hnf_cli.io.limits.check_torch_archive` against ``budget_bytes``; a file that is unsafe
+    (pickled objects) or damaged is one :class:`HnfError` naming ``what``, and nothing of it runs."""
+    import torch
+
+    from hnf_cli.errors import exception_reason
+    from hnf_cli.io.limits import check_regular_file, check_torch_archive
+
+    check_regular_file(path, what)
+    check_torch_archive(path, budget_bytes, what, fix)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+    except Exception as exc:  # noqa: BLE001 - unsafe (pickled objects) or damaged: either way not loaded
+        raise HnfError(f"cannot load {what} {path} safely ({exception_reason(exc)}); {fix}") from None

@@ -39,7 +39,7 @@ from typing import Any
 
 import torch
 
-from hnf_cli.errors import HnfError
+from hnf_cli.errors import HnfError, exception_reason
 from hnf_cli.interop.untrusted import (
     TRUST_FLAG,
     UnsafeFileError,
@@ -76,7 +76,7 @@ def read_torchscript_module(path: Path, budget_bytes: int, *, trust_code: bool =
     try:
         module = torch.jit.load(str(path), map_location="cpu")
     except Exception as exc:  # noqa: BLE001 - damaged or from another torch: one line
-        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        reason = exception_reason(exc)
         raise HnfError(f"cannot load {what} ({type(exc).__name__}: {reason}); re-save it with torch.jit.save") \
             from None
     if not trust_code:

@@ -30,7 +30,7 @@ import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
-from hnf_cli.errors import HnfError, HnfUsageError
+from hnf_cli.errors import HnfError, HnfUsageError, exception_reason
 
 __all__ = ["DEFAULT_BUDGET_CAP_MB", "DEFAULT_BUDGET_FRACTION", "MAX_PICKLE_BYTES", "MAX_PICKLE_EXPANSION",
            "check_allocation", "check_pickle_expansion", "check_regular_file", "check_torch_archive",
@@ -362,7 +362,7 @@ def check_pickle_expansion(data: bytes, what: str, fix: str, limit: int = MAX_PI
             else:  # STOP
                 return largest
     except (ValueError, IndexError) as exc:  # truncated, unknown opcode, stack underflow
-        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        reason = exception_reason(exc)
         raise HnfError(f"{what}: its pickle is damaged, not a whole pickle ({reason}), so it was not loaded; "
                        f"{fix}") from None
 
