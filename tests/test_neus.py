@@ -494,3 +494,23 @@ def test_hocon_size_and_entries_are_bounded(text, needle):
         parse_hocon(text, "conf", "fix")
     assert needle in str(info.value) and "\n" not in str(info.value)
     assert parse_hocon("a = [" + "1," * 9_000 + "]", "conf", "fix")["a"] == [1] * 9_000
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda config: config.update(zz_extra=1), "unknown field settings ['zz_extra']"),
+    (lambda config: config.update(skip_in=list(range(65))), "skip_in must be a list of at most 64 entries"),
+    (lambda config: config.update(d_hidden="wide"), "d_hidden"),
+])
+def test_an_imported_checkpoint_with_edited_network_settings_is_refused_in_one_line(tmp_path, capsys, edit, needle):
+    """The foreign-layout settings of a checkpoint (checkpoint.settings_from_dict) through the CLI."""
+    run = write_run(tmp_path, ReferenceSdfNetwork(seed=4))
+    code, _, err = run_cli(["import", run / "checkpoints" / "ckpt_000500.pth", "-o", tmp_path / "n.ckpt", "-q"],
+                           capsys)
+    assert code == 0, err
+    data = torch.load(tmp_path / "n.ckpt", weights_only=True)
+    edit(data["config"])
+    torch.save(data, tmp_path / "edited.ckpt")
+    code, _, err = run_cli(["normals", tmp_path / "edited.ckpt", "--n", "8", "-o", tmp_path / "o.h5"], capsys)
+    assert code in (1, 2) and needle in err, err
+    assert_one_line_error(code, err, code, needle)
+    assert not (tmp_path / "o.h5").exists()
